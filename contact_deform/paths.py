@@ -1,0 +1,28 @@
+"""Where config files and shipped models live, in a source tree and in a ROS install."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+_PKG_DIR = Path(__file__).resolve().parent
+
+
+def config_dir() -> Path:
+    """The config/ folder: $CONTACT_DEFORM_CONFIG, the source tree, or share/contact_deform/config."""
+    env = os.environ.get("CONTACT_DEFORM_CONFIG")
+    if env:
+        return Path(env)
+    src = _PKG_DIR.parent / "config"
+    if src.is_dir():
+        return src
+    try:
+        from ament_index_python.packages import get_package_share_directory
+
+        return Path(get_package_share_directory("contact_deform")) / "config"
+    except Exception:  # noqa: BLE001 - no ROS install: fall back to the source layout
+        return src
+
+
+def models_dir() -> Path:
+    """Shipped trained models (package data, so they travel with every install)."""
+    return _PKG_DIR / "models"
