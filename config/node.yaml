@@ -1,0 +1,32 @@
+# contact_deform_node parameters (a ROS 2 params file; also read by the demo and
+# contact-deform-process). Types are strict: write floats with a decimal point.
+# Field meanings: contact_deform/ros/params.py (NodeConfig) and the README.
+contact_deform_node:
+  ros__parameters:
+    scene: hand                     # the hand pressing a cube (the default demo)
+    variant: full
+    models: default                 # shipped learned fields (contact_deform/models/)
+    model_files: [""]               # "collider=path.pt" overrides; [""] = none
+    allow_subspace_only: false
+    sim_config: ""                  # "" = config/sim.yaml
+    sim_rate: 90.0
+    frame_id: world
+    colliders: ["cube"]             # "name" (topic /contact_deform/<name>/pose) or "name=topic"
+    joint_states_topic: /joint_states
+    output_namespace: /contact_deform
+    mesh_rate: 90.0
+    marker_rate: 30.0
+    contact_marker_rate: 30.0
+    diagnostics_rate: 1.0
+    record_path: ""                 # MCAP bag directory; "" = no recording
+    record_marker: true
+    record_compression: none
+    record_queue: 2048
+    torch_device: cpu
+    torch_threads: 1
+    stale_timeout: 0.5
+    max_future: 0.5
+    max_collider_speed: 2.0
+    quat_tolerance: 0.05
+    log_throttle: 2.0
+    max_steps: 0

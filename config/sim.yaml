@@ -1,0 +1,35 @@
+# Runtime subspace dynamics (contact_deform.dynamics.SimConfig). `default` applies to every
+# scene; `scenes.<name>` overrides single keys for one scene. Units: SI.
+default:
+  dt: 0.0111111111          # frame time step [s] (90 Hz)
+  substeps: 1               # backward-Euler substeps per frame
+  newton_iterations: 4      # Newton iterations per substep (at most)
+  newton_tolerance: 1.0e-10 # stop when the Newton decrement is below this [J]
+  line_search_steps: 8      # backtracking halvings (Armijo)
+  elastic_hessian_every: 4  # modified Newton: refresh the elastic Hessian every N substeps
+                            # (and whenever the line search fails with a stale one)
+  contact_stiffness: 2.0e+7  # penalty per unit area k [N/m^3]: E = k/2 sum_i a_i min(0, phi)^2
+  damping_mass: 0.5         # Rayleigh alpha [1/s]
+  damping_stiffness: 0.002  # Rayleigh beta [s] (on the rest reduced stiffness)
+  gravity: [0.0, 0.0, -9.81]
+  kinematic_bones: false    # skeleton: bones set to the FK target (true) or pulled by springs
+  bone_spring_frequency: 30.0  # [Hz] spring bone -> FK target (mass-weighted, 12 dof per bone)
+  tether_frequency: 0.0     # [Hz] soft spring of every free handle to its rest (0 = off)
+  culling: true             # skip colliders / points out of reach (false: evaluate everything)
+  reach: 0.02               # field reach beyond the collider surface [m] (a field's own wins)
+  reach_margin: 0.01        # extra margin for the per-step candidate points [m]
+  taper_width: 0.006        # the field fades to zero over the last taper_width of reach [m]
+  cubature_elements: 240    # elastic cubature tets (0 = every tet)
+  cubature_poses: 8
+  cubature_seed: 0
+  max_contact_displacement: 0.05  # |u| limit when a field states no training maximum [m]
+  displacement_limit_factor: 1.25 # |u| <= factor x the field's largest training displacement
+  max_vertex_step: 0.05     # a frame moving any vertex further than this is implausible [m]
+  max_kinetic_energy: 50.0  # implausible above this [J]
+  recovery_substeps: 4      # a failed frame is retried with substeps x this, then subspace only
+scenes:
+  duck:
+    gravity: [0.0, 0.0, 0.0]
+    tether_frequency: 2.0
+  hand:
+    gravity: [0.0, 0.0, 0.0]

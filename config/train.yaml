@@ -1,0 +1,25 @@
+# Training settings for contact-deform-train (contact_deform/field/train.py, baselines.py).
+# Network (paper Sec. 4.1: fully connected, 2 hidden layers, tanh); n_handles comes from the scene.
+field:
+  widths: [64, 64]
+  activation: tanh
+  sparse: true          # Eq. 4, W(X) = diag(U(X)); false = the dense ablation (Eq. 3)
+train:
+  epochs: 300
+  batch_size: 4096      # points per step (nodes + 2 x edge pairs)
+  lr: 0.003
+  lr_final: 0.0001      # cosine decay
+  edge_weight: 1.0      # surface-edge difference term (Sec. 4.1)
+  edge_fraction: 0.25
+  near_threshold: 0.01  # |r| above this x the sample's max: near contact, always kept
+  far_fraction: 0.1     # share of far nodes / edges kept (so the field learns zero there)
+  val_fraction: 0.2     # configurations held out for validation / early stopping
+  patience: 30
+  max_steps_per_epoch: 0
+  min_steps_per_epoch: 20  # small data sets: several passes per epoch
+  seed: 0
+  device: auto          # cuda if available, else cpu
+  progress: true
+object_space:           # Romero et al. 2021 baseline
+  n_components: 32
+  widths: [64, 64]

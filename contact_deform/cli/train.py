@@ -1,0 +1,128 @@
+"""contact-deform-train: train a contact field (or a baseline) on a sample directory.
+
+    contact-deform-train --data DIR --out MODEL.pt [--config config/train.yaml]
+        [--method contact_centric|dense|object_space] [--epochs N] [--width W]
+        [--configurations N] [--device cpu|cuda|auto] [--seed S]
+
+The exact command is stored in the checkpoint (meta.command) and in MODEL.pt.cmd.txt;
+the metrics in MODEL.pt.json.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shlex
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..config import from_dict, read_yaml
+from ..errors import ContactDeformError, DataError
+from ..field.baselines import ObjectSpaceConfig, train_object_space
+from ..field.checkpoint import save_checkpoint
+from ..field.data import SampleSet
+from ..field.model import FieldConfig
+from ..field.train import TrainConfig, train_field
+
+METHODS = ("contact_centric", "dense", "object_space")
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="contact-deform-train", description=__doc__.split("\n")[0])
+    p.add_argument("--data", required=True, help="sample directory (contact-deform-generate)")
+    p.add_argument("--out", required=True, help="checkpoint to write (MODEL.pt)")
+    p.add_argument("--config", default="train.yaml", help="training YAML (default config/train.yaml)")
+    p.add_argument("--method", choices=METHODS, default="contact_centric")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--width", type=int, help="width of every hidden layer")
+    p.add_argument("--configurations", type=int,
+                   help="train on the first N object configurations only")
+    p.add_argument("--device", help="cpu, cuda or auto (default: config, auto)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def select_samples(samples: SampleSet, n_configurations: int | None) -> tuple[list, dict]:
+    """Converged samples (optionally of the first N configurations) and counts for the log."""
+    loaded = [s for s in samples]
+    conv = [s for s in loaded if bool(s["converged"])]
+    cfgs = sorted({int(s["config_index"]) for s in conv})
+    if n_configurations:
+        keep = set(cfgs[:n_configurations])
+        conv = [s for s in conv if int(s["config_index"]) in keep]
+        cfgs = sorted(keep)
+    info = {"samples_read": len(loaded), "samples_used": len(conv),
+            "not_converged_skipped": len(loaded) - sum(bool(s["converged"]) for s in loaded),
+            "failed_recorded": len(samples.failed()), "train_configurations": len(cfgs)}
+    if not conv:
+        raise DataError(f"{samples.directory}: no converged samples to train on ({info})")
+    return conv, info
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parse_args(argv)
+    command = shlex.join(["contact-deform-train", *argv])
+    torch.set_num_threads(1)
+    try:
+        raw = read_yaml(args.config)
+        fcfg = from_dict(FieldConfig, raw.get("field", {}), "train.yaml:field")
+        tcfg = from_dict(TrainConfig, raw.get("train", {}), "train.yaml:train")
+        ocfg = from_dict(ObjectSpaceConfig, raw.get("object_space", {}), "train.yaml:object_space")
+        over = {k: v for k, v in (("epochs", args.epochs), ("device", args.device),
+                                  ("seed", args.seed)) if v is not None}
+        if args.no_progress:
+            over["progress"] = False
+        tcfg = dataclasses.replace(tcfg, **over)
+        if args.width:
+            fcfg = dataclasses.replace(fcfg, widths=(args.width,) * len(fcfg.widths))
+            ocfg = dataclasses.replace(ocfg, widths=(args.width,) * len(ocfg.widths))
+        if args.method == "dense":
+            fcfg = dataclasses.replace(fcfg, sparse=False)
+
+        samples = SampleSet(args.data)
+        meta = samples.meta
+        from ..scenes import build_scene
+
+        scene = build_scene(meta["scene"], meta.get("variant", "full"))
+        if scene.digest() != meta["scene_digest"]:
+            raise DataError(f"{args.data}: samples were made for scene '{meta['scene']}' digest "
+                            f"{meta['scene_digest']}, the scene built now has digest {scene.digest()}")
+        chosen, info = select_samples(samples, args.configurations)
+        print(f"contact-deform-train: {args.method} on {info['samples_used']} samples, "
+              f"{info['train_configurations']} configurations, scene {meta['scene']}", flush=True)
+        ck_meta = {"scene": meta["scene"], "variant": meta.get("variant", "full"),
+                   "scene_digest": meta["scene_digest"], "collider": meta["collider"],
+                   "method": args.method, "command": command, "data": str(args.data),
+                   "data_info": info, "train_config": dataclasses.asdict(tcfg)}
+        out = Path(args.out)
+        if args.method == "object_space":
+            model, metrics = train_object_space(chosen, scene.subspace, ocfg, tcfg)
+            ck_meta["metrics"] = metrics
+            model.save(out, ck_meta)
+        else:
+            fcfg = dataclasses.replace(fcfg, n_handles=scene.subspace.n_handles)
+            res = train_field(chosen, scene.mesh, scene.subspace, fcfg, tcfg)
+            metrics = res.metrics
+            ck_meta.update(metrics=metrics, reach=metrics["reach"],
+                           history=[{k: v for k, v in h.items()} for h in res.history[-5:]])
+            save_checkpoint(out, res.model, res.model.config, res.normalisation, ck_meta)
+    except ContactDeformError as e:
+        print(f"contact-deform-train: error: {e}", file=sys.stderr)
+        return 2
+    Path(str(out) + ".cmd.txt").write_text(command + "\n")
+    Path(str(out) + ".json").write_text(json.dumps(
+        {"command": command, "method": args.method, "data_info": info, "metrics": metrics},
+        indent=1, default=lambda o: o.tolist() if isinstance(o, np.ndarray) else str(o)))
+    val = metrics.get("val") or {}
+    print(f"wrote {out} ({out.stat().st_size / 1024:.0f} kB); val rel_l2 "
+          f"{val.get('rel_l2', metrics.get('val_rel_l2'))}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,369 @@
+"""Training-sample generation (paper Sections 4.2 and 4.3): plan, solve, write.
+
+A run has two stages that meet through DIR/plan.json:
+
+1. The plan (deterministic given the settings and the seed): object configurations
+   (candidates from subspace pushes, or joint poses, then furthest-point selection),
+   contact nodes (geodesic FPS on the rest surface), collider rotations (FPS on SO(3))
+   and, per (configuration, location, rotation) "task", an increasing noisy depth
+   sequence with the collider pose of every depth. Sample index = task * depths + m.
+2. The solves: each task's depths in order with the null-space FEM, each warm-started
+   from the previous depth (``NullSpaceSolver.solve`` with d0, what ``solve_sequence``
+   does, but each sample is written as soon as it is solved). Tasks run on ``jobs``
+   processes (spawned, one BLAS thread each, each builds the scene once).
+
+Resuming: a sample whose .npz exists is never redone (files are written atomically);
+a task interrupted part-way restarts from its last written depth (warm start d = R r).
+Solves that fail, or do not converge, are recorded in DIR/failed.jsonl with the reason
+(a non-converged but finite solution is still written, with converged = False);
+failed samples without a file are skipped on resume unless ``retry_failed``.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import from_dict, read_yaml, to_dict
+from .errors import ConfigError, DataError, SceneError
+from .field import configurations as cfgs
+from .field import sampling
+from .field.data import append_failed, sample_path, write_meta, write_sample
+
+PLAN_FORMAT = 1
+CONFIG_FILE = "generate.yaml"
+
+
+@dataclass
+class GenerateSettings:
+    """What to sample (Section 4.2); see config/generate.yaml."""
+
+    configurations: int = 4  # object configurations (FPS among candidates; 1: the rest state)
+    locations: int = 16  # contact nodes (geodesic FPS)
+    rotations: int = 4  # collider rotations (FPS on SO(3), the identity first)
+    depths: int = 4  # depths per (configuration, location, rotation), evenly spaced
+    max_depth: float | None = None  # [m]; None: the scene's max_depth for the collider
+    depth_noise: float = 0.3  # uniform noise, fraction of the depth spacing
+    rotation_candidates: int = 2000
+    region_min_z_fraction: float = 0.0  # contact only above this share of the height
+    normal_smoothing: int = 2  # rounds of vertex-normal averaging (staircase surfaces)
+    seed: int = 0
+    jobs: int = 1  # worker processes (does not change the plan or the results)
+    candidates: cfgs.CandidateSettings = field(default_factory=cfgs.CandidateSettings)
+    solver: dict[str, Any] = field(default_factory=dict)  # SolverSettings overrides
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def load_settings(scene: str, variant: str, overrides: dict | None = None,
+                  config: str | Path = CONFIG_FILE) -> GenerateSettings:
+    """defaults <- scene section <- scene.variants[variant] <- overrides (None values skipped)."""
+    data = read_yaml(config)
+    merged = dict(data.get("defaults", {}))
+    sec = dict(data.get(scene, {}))
+    variants = sec.pop("variants", {}) or {}
+    merged = _merge(_merge(merged, sec), variants.get(variant, {}) or {})
+    merged = _merge(merged, {k: v for k, v in (overrides or {}).items() if v is not None})
+    return from_dict(GenerateSettings, merged, f"{Path(config).name}:{scene}.{variant}")
+
+
+def solver_settings(settings: GenerateSettings):
+    from .fem.solver import SolverSettings
+
+    return from_dict(SolverSettings, dict(settings.solver), "generate.solver")
+
+
+# ---- the plan ----------------------------------------------------------------------------------
+def _request(scene, collider_name: str, settings: GenerateSettings) -> dict:
+    s = to_dict(settings)
+    s.pop("jobs")
+    return {"scene": scene.name, "variant": scene.variant, "collider": collider_name,
+            "scene_digest": scene.digest(), "settings": s}
+
+
+def build_plan(scene, collider_name: str, settings: GenerateSettings) -> dict:
+    """The sample plan as plain data (saved as DIR/plan.json)."""
+    if collider_name not in scene.colliders:
+        raise SceneError(f"scene {scene.name!r} has no collider {collider_name!r}; expected one "
+                         f"of {sorted(scene.colliders)}")
+    collider = scene.colliders[collider_name]
+    max_depth = settings.max_depth if settings.max_depth is not None else \
+        scene.max_depth.get(collider_name)
+    if max_depth is None or max_depth <= 0:
+        raise ConfigError(f"no max_depth for collider {collider_name!r}: set it in scenes.yaml "
+                          f"or generate.yaml (found {max_depth!r})")
+    rng_cand, rng_rot, rng_depth = (np.random.default_rng(s) for s in
+                                    np.random.SeedSequence(settings.seed).spawn(3))
+    mesh, sub = scene.mesh, scene.subspace
+    X, faces = mesh.nodes, mesh.faces
+    region = sampling.contact_region(X, faces, scene.fixed_nodes, settings.region_min_z_fraction)
+    t0 = time.perf_counter()
+    if scene.skeleton is not None:
+        Q = cfgs.skeleton_candidates(scene, settings.candidates, rng_cand)
+    elif settings.configurations > 1:
+        Q = cfgs.pushing_candidates(scene, collider, max_depth, settings.candidates, rng_cand,
+                                    region=region)
+    else:
+        Q = sub.rest_state()[None]
+    if settings.configurations > len(Q):
+        raise ConfigError(f"asked for {settings.configurations} configurations but only "
+                          f"{len(Q)} candidates exist (raise candidates.paths / steps)")
+    ci = sampling.select_configurations(sub, Q, settings.configurations) if len(Q) > 1 \
+        else np.zeros(1, np.int64)
+    t_conf = time.perf_counter() - t0
+    nodes = sampling.select_contact_nodes(X, faces, settings.locations, region=region)
+    Rs = sampling.select_rotations(settings.rotations, rng_rot, settings.rotation_candidates)
+    M = settings.depths
+    tasks = []
+    for c, qi in enumerate(ci):
+        xs = sub.deform(Q[qi])
+        nrm = sampling.vertex_normals(xs, faces, settings.normal_smoothing)
+        for li, node in enumerate(nodes):
+            for k, R in enumerate(Rs):
+                t = len(tasks)
+                depths = sampling.depth_schedule(max_depth, M, settings.depth_noise, rng_depth)
+                trans = [sampling.place_collider(collider, R, xs[node], nrm[node], d).t
+                         for d in depths]
+                tasks.append({"task": t, "config_index": c, "location_index": li,
+                              "contact_node": int(node), "rotation_index": k,
+                              "point": xs[node].tolist(), "normal": nrm[node].tolist(),
+                              "depths": depths.tolist(),
+                              "translations": np.asarray(trans).tolist(),
+                              "samples": list(range(t * M, (t + 1) * M))})
+    return {"format": PLAN_FORMAT, "request": _request(scene, collider_name, settings),
+            "max_depth": float(max_depth), "configuration_candidates": int(len(Q)),
+            "configuration_candidate_indices": ci.tolist(), "configuration_seconds": t_conf,
+            "configurations": Q[ci].tolist(), "contact_nodes": nodes.tolist(),
+            "rotations": Rs.reshape(-1, 9).tolist(), "tasks": tasks,
+            "n_samples": len(tasks) * M}
+
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj))
+    os.replace(tmp, path)
+
+
+def load_or_build_plan(out: Path, scene, collider_name: str, settings: GenerateSettings) -> dict:
+    """DIR/plan.json if it exists and was made for the same request, else a new plan."""
+    path = out / "plan.json"
+    req = json.loads(json.dumps(_request(scene, collider_name, settings)))
+    if path.is_file():
+        plan = json.loads(path.read_text())
+        if plan.get("request") != req:
+            old = plan.get("request", {})
+            diff = sorted(k for k in set(old) | set(req) if old.get(k) != req.get(k))
+            if "settings" in diff:
+                so, sn = old.get("settings", {}), req["settings"]
+                diff += [f"settings.{k}" for k in sorted(set(so) | set(sn)) if so.get(k) != sn.get(k)]
+            raise DataError(f"{path}: made for another request (differs in {diff}); expected "
+                            f"{ {k: req[k] for k in diff if k in req} }, found "
+                            f"{ {k: old.get(k) for k in diff if k in old} }; use a new --out")
+        return plan
+    plan = build_plan(scene, collider_name, settings)
+    out.mkdir(parents=True, exist_ok=True)
+    _write_json(path, plan)
+    return plan
+
+
+# ---- the solves -----------------------------------------------------------------------------------
+_STATE: dict[str, Any] = {}
+
+
+def _init_worker(scene_name: str, variant: str, collider_name: str, solver_dict: dict,
+                 out: str) -> None:
+    """Per process: build the scene and the solver once."""
+    from .fem.solver import NullSpaceSolver, SolverSettings
+    from .scenes import build_scene
+
+    scene = build_scene(scene_name, variant)
+    settings = from_dict(SolverSettings, dict(solver_dict), "generate.solver")
+    _STATE.update(scene=scene, collider=scene.colliders[collider_name], out=Path(out),
+                  solver=NullSpaceSolver(scene.mesh, scene.material, scene.subspace.basis,
+                                         scene.fixed_nodes, settings))
+
+
+def _solve_task(job: dict) -> list[dict]:
+    """Solve one task's depths m0.. in order, warm-started; write the pending ones.
+    Returns one record per written or failed sample."""
+    from .geometry import Pose
+
+    scene, collider, solver, out = (_STATE[k] for k in ("scene", "collider", "solver", "out"))
+    q = np.asarray(job["q"])
+    R = np.asarray(job["R"]).reshape(3, 3)
+    xs = scene.subspace.deform(q)
+    d = None if job["d0"] is None else np.asarray(job["d0"])
+    recs = []
+    for m in range(job["m0"], job["m_end"]):
+        idx = job["samples"][m]
+        pose = Pose(R, job["translations"][m])
+        rec = {"index": idx, "task": job["task"], "depth": job["depths"][m]}
+        try:
+            res = solver.solve(xs, collider, pose, d)
+            ok = np.all(np.isfinite(res.d)) and np.isfinite(res.residual)
+        except Exception as e:  # noqa: BLE001 - recorded in failed.jsonl, never dropped
+            res, ok, rec["reason"] = None, False, f"{type(e).__name__}: {e}"
+        if not ok:
+            rec.setdefault("reason", "non-finite solution")
+            rec["status"] = "failed"
+            d = None  # next depth starts cold
+            if m in job["pending"]:
+                recs.append(rec)
+            continue
+        d = res.d
+        if m in job["pending"]:
+            write_sample(out, idx, q=q, R=R, t=pose.t, depth=job["depths"][m],
+                         contact_node=job["contact_node"], config_index=job["config_index"],
+                         rotation_index=job["rotation_index"], location_index=job["location_index"],
+                         task=job["task"], r=res.d @ R,  # r_i = R^T d_i (collider frame)
+                         converged=bool(res.converged), iterations=int(res.iterations),
+                         residual=float(res.residual), seconds=float(res.seconds),
+                         force=res.force, max_penetration=float(res.max_penetration),
+                         cg_iterations=int(res.cg_iterations))
+            rec.update(status="ok" if res.converged else "not_converged",
+                       seconds=float(res.seconds), iterations=int(res.iterations),
+                       residual=float(res.residual))
+            if not res.converged:
+                rec["reason"] = (f"not converged after {res.iterations} Newton iterations "
+                                 f"(residual {res.residual:.3g})")
+            recs.append(rec)
+    return recs
+
+
+def _failed_indices(out: Path) -> set[int]:
+    p = out / "failed.jsonl"
+    if not p.is_file():
+        return set()
+    recs = [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
+    return {int(r["index"]) for r in recs if r.get("status", "failed") == "failed"}
+
+
+def _drop_failed_records(out: Path, indices: set[int]) -> None:
+    p = out / "failed.jsonl"
+    if not p.is_file() or not indices:
+        return
+    keep = [line for line in p.read_text().splitlines()
+            if line.strip() and int(json.loads(line)["index"]) not in indices]
+    _write_json_lines(p, keep)
+
+
+def _write_json_lines(p: Path, lines: list[str]) -> None:
+    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
+    tmp.write_text("".join(line + "\n" for line in lines))
+    os.replace(tmp, p)
+
+
+def plan_jobs(plan: dict, out: Path, limit: int | None = None,
+              retry_failed: bool = False) -> tuple[list[dict], dict]:
+    """Pending work as one job per task (what is left of it), and counts."""
+    done = {int(p.stem) for p in (out / "samples").glob("*.npz") if p.stem.isdigit()} \
+        if (out / "samples").is_dir() else set()
+    failed = _failed_indices(out) - done
+    skip = set() if retry_failed else failed
+    Q = plan["configurations"]
+    Rs = plan["rotations"]
+    jobs, budget, left = [], (np.inf if limit is None else int(limit)), 0
+    for task in plan["tasks"]:
+        pend = [m for m, i in enumerate(task["samples"]) if i not in done and i not in skip]
+        take = pend[:int(min(len(pend), max(budget, 0)))]
+        left += len(pend) - len(take)
+        if not take:
+            continue
+        budget -= len(take)
+        m0 = take[0]
+        d0 = None
+        if m0 > 0 and task["samples"][m0 - 1] in done:  # warm start from the written depth
+            with np.load(sample_path(out, task["samples"][m0 - 1])) as z:
+                d0 = z["r"].astype(np.float64) @ np.asarray(z["R"]).T
+        jobs.append({**task, "q": Q[task["config_index"]], "R": Rs[task["rotation_index"]],
+                     "m0": m0, "m_end": take[-1] + 1, "pending": take, "d0": d0})
+    counts = {"planned": plan["n_samples"], "already_done": len(done),
+              "skipped_failed": len(skip), "to_solve": int(sum(len(j["pending"]) for j in jobs)),
+              "left_after_limit": left}
+    return jobs, counts
+
+
+def generate(scene_name: str, collider_name: str, out: str | Path, variant: str = "small",
+             settings: GenerateSettings | None = None, limit: int | None = None,
+             retry_failed: bool = False, progress: bool = True, log=print) -> dict:
+    """Plan (or reload the plan of) DIR and solve what is missing. Returns the summary."""
+    from tqdm import tqdm
+
+    from .scenes import build_scene
+
+    out = Path(out)
+    settings = settings or load_settings(scene_name, variant)
+    t0 = time.perf_counter()
+    scene = build_scene(scene_name, variant)
+    plan = load_or_build_plan(out, scene, collider_name, settings)
+    solver = solver_settings(settings)
+    write_meta(out, {
+        "scene": scene.name, "variant": scene.variant, "scene_digest": scene.digest(),
+        "collider": collider_name, "collider_params": scene.colliders[collider_name].params(),
+        "material": to_dict(scene.material),
+        "subspace": {"n_handles": scene.subspace.n_handles, "n_dof": scene.subspace.n_dof},
+        "sampling": {**plan["request"]["settings"], "max_depth": plan["max_depth"],
+                     "n_samples": plan["n_samples"],
+                     "configuration_candidates": plan["configuration_candidates"]},
+        "solver": to_dict(solver), "plan": "plan.json"})
+    if retry_failed:
+        _drop_failed_records(out, _failed_indices(out))
+    jobs, counts = plan_jobs(plan, out, limit, retry_failed)
+    log(f"{scene.name}/{scene.variant} + {collider_name}: {counts['planned']} samples planned, "
+        f"{counts['already_done']} done, {counts['to_solve']} to solve on {settings.jobs} job(s)")
+    stats = {"ok": 0, "not_converged": 0, "failed": 0}
+    secs: list[float] = []
+    interrupted = False
+    bar = tqdm(total=counts["to_solve"], unit="sample", disable=not progress, file=sys.stderr)
+
+    def consume(recs):
+        for r in recs:
+            stats[r["status"]] += 1
+            if "seconds" in r:
+                secs.append(r["seconds"])
+            if r["status"] != "ok":
+                append_failed(out, r["index"], r["reason"], **{k: v for k, v in r.items()
+                                                               if k not in ("index", "reason")})
+        bar.update(len(recs))
+
+    init = (scene.name, scene.variant, collider_name, dict(settings.solver), str(out))
+    try:
+        if settings.jobs <= 1 or len(jobs) <= 1:
+            _init_worker(*init)
+            for j in jobs:
+                consume(_solve_task(j))
+        else:
+            for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+                os.environ[k] = "1"  # inherited by the spawned workers before numpy loads
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(min(settings.jobs, len(jobs)), _init_worker, init) as pool:
+                for recs in pool.imap_unordered(_solve_task, jobs):
+                    consume(recs)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        bar.close()
+    wall = time.perf_counter() - t0
+    summary = {**counts, **stats, "interrupted": interrupted, "wall_seconds": wall,
+               "solve_seconds_mean": float(np.mean(secs)) if secs else None,
+               "solve_seconds_total": float(np.sum(secs)),
+               "configuration_seconds": plan.get("configuration_seconds"), "out": str(out)}
+    done_now = stats["ok"] + stats["not_converged"]
+    log(f"solved {done_now} ({stats['not_converged']} not converged), {stats['failed']} failed"
+        f"{' [interrupted]' if interrupted else ''}; {wall:.1f} s wall"
+        + (f", {summary['solve_seconds_mean']:.2f} s per solve" if secs else "")
+        + (f"; failures in {out / 'failed.jsonl'}" if stats["failed"] or stats["not_converged"] else ""))
+    return summary

@@ -1,0 +1,210 @@
+"""Contact on the render surface with the learned displacement, x = x_s + u (method.md Sec. 4).
+
+Per collider c with pose (R_c, t_c) and field f_c (or None: subspace only):
+
+    z_i = R_c^T (x_s,i - t_c)                     collider-frame point (paper Eq. 3 frame)
+    u_c,i = s_c,i R_c r_c(z_i)                    learned collider-space displacement, rotated
+    x_i = x_s,i + sum_c u_c,i                     one field per collider, summed
+    E = sum_c sum_i k a_i / 2 min(0, phi_c(x_i))^2    penalty on every collider's SDF
+
+s_c,i = taper(|z_i|) goes smoothly from 1 to 0 over the last ``taper_width`` of the
+field's reach (a distance from the collider origin, the cheap bound), so points leaving
+the evaluated set do not jump (no seam). The Jacobian used for the gradient and the
+Gauss-Newton Hessian is exact in z:
+
+    dx_i/dq = (I + sum_c [s R drdz R^T + (R r) s' n^T]) B_i,   n = R z_i / |z_i|
+
+The field's handle features (the relative frames, Eq. 3) are prepared once per substep from
+the state at its start and held during the Newton iterations (lagged), so the energy the
+Newton solve minimises is a fixed function of q and its gradient is exact.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..geometry import Pose
+
+
+def taper(phi: np.ndarray, reach: float, width: float) -> tuple[np.ndarray, np.ndarray]:
+    """s (k,) in [0, 1] and ds/dphi (k,) of a distance phi (k,): 1 for phi <= reach - width,
+    0 for phi >= reach, C1 smoothstep in between."""
+    t = np.clip((reach - phi) / width, 0.0, 1.0)
+    s = t * t * (3.0 - 2.0 * t)
+    ds = -(6.0 * t * (1.0 - t)) / width
+    return s, ds
+
+
+@dataclass
+class ContactInfo:
+    """Contact of one collider this step.
+
+    active: any point penetrating; n_points: how many; max_penetration [m] (>= 0);
+    force (3,) [N] world: the total force the collider applies to the object;
+    points (p, 3) world positions of the penetrating render points (x_s + u).
+    """
+
+    active: bool = False
+    n_points: int = 0
+    max_penetration: float = 0.0
+    force: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+
+
+@dataclass
+class ColliderStage:
+    """Per-substep data of one collider that can reach the object.
+
+    cand: (p,) positions in the active set A of the points within reach of its centre
+    """
+
+    name: str
+    collider: object
+    pose: Pose
+    field: object | None
+    reach: float  # field reach about the collider origin [m]
+    limit: float  # largest |r| allowed [m] (np.inf: none)
+    cand: np.ndarray
+
+
+class RadialField:
+    """A small analytic field with the runtime interface, for tests and demos:
+    r(z) = amp exp(-|z|^2 / sigma^2) z (collider frame, pushes points away from the centre).
+    ``W`` scales it per point by (1 + gain * sum_h W_ih h / H) so the weights path is used."""
+
+    def __init__(self, amp: float, sigma: float, gain: float = 0.0,
+                 reach: float | None = None, max_displacement: float | None = None):
+        self.amp, self.sigma, self.gain = float(amp), float(sigma), float(gain)
+        self.reach = reach
+        self.max_displacement = max_displacement
+        self.frames = None
+
+    def prepare(self, frames: np.ndarray, R: np.ndarray, t: np.ndarray) -> None:
+        self.frames = frames
+
+    def evaluate(self, z: np.ndarray, W, grad: bool = False):
+        e = self.amp * np.exp(-np.einsum("ij,ij->i", z, z) / self.sigma ** 2)
+        if self.gain and W is not None:
+            H = W.shape[1]
+            e = e * (1.0 + self.gain * (W @ np.arange(H, dtype=float)) / H)
+        r = e[:, None] * z
+        if not grad:
+            return r, None
+        drdz = e[:, None, None] * (np.eye(3)[None] - 2.0 / self.sigma ** 2 * z[:, :, None] * z[:, None, :])
+        return r, drdz
+
+
+class SurfaceContact:
+    """Contact energy on a subset A of the render points, for one substep.
+
+    B_A: (3|A|, d) csr basis rows of the active points; o_A (3|A|,); W_A (|A|, H) csr weights;
+    areas (|A|,) [m^2] lumped vertex areas; stages: colliders in reach (positions into A).
+    """
+
+    def __init__(self, B_A: sp.csr_matrix, o_A: np.ndarray, W_A, areas: np.ndarray,
+                 stages: list[ColliderStage], stiffness: float, taper_width: float):
+        self.B = B_A
+        self.BT = B_A.T.tocsr()
+        self.o = o_A
+        self.W = W_A
+        self.k_a = stiffness * areas  # (|A|,) [N/m]
+        self.stages = stages
+        self.taper_width = taper_width
+        self.n_field_points = 0  # points evaluated by fields in the last call
+        self.last = None
+
+    def displaced(self, q: np.ndarray, grad: bool):
+        """x (|A|, 3) world, J (|A|, 3, 3) dx/dx_s (None unless grad), max |u| [m]."""
+        xs = (self.B @ q + self.o).reshape(-1, 3)
+        x = xs.copy()
+        J = np.broadcast_to(np.eye(3), (len(xs), 3, 3)).copy() if grad else None
+        umax = 0.0
+        nf = 0
+        for st in self.stages:
+            if st.field is None:
+                continue
+            R, t = st.pose.R, st.pose.t
+            zc = (xs[st.cand] - t) @ R  # (p, 3) collider frame
+            dist = np.sqrt(np.einsum("ij,ij->i", zc, zc))
+            s, ds = taper(dist, st.reach, self.taper_width)  # reach about the collider origin
+            live = s > 0
+            if not live.any():
+                continue
+            idx = st.cand[live]
+            z = zc[live]
+            r, drdz = st.field.evaluate(z, self.W[idx], grad=grad)
+            nf += len(idx)
+            rn = np.linalg.norm(r, axis=1)
+            over = rn > st.limit
+            if over.any():  # clamp implausible outputs (stability), exact Jacobian of the clamp
+                sc = st.limit / rn[over]
+                rh = r[over] / rn[over, None]
+                if grad:
+                    Pm = np.eye(3)[None] - rh[:, :, None] * rh[:, None, :]
+                    drdz[over] = sc[:, None, None] * (Pm @ drdz[over])
+                r[over] = r[over] * sc[:, None]
+            sl = s[live]
+            u = sl[:, None] * (r @ R.T)  # world
+            x[idx] += u  # idx unique within one collider
+            umax = max(umax, float(np.sqrt(np.max(np.einsum("ij,ij->i", u, u)))))
+            if grad:
+                # z-derivative, in world: R drdz R^T, plus the taper's: (R r) s' (R n0)^T
+                Jr = R @ drdz @ R.T  # (p, 3, 3)
+                nw = (zc[live] / np.maximum(dist[live], 1e-12)[:, None]) @ R.T  # d|z|/dx_s
+                J[idx] += sl[:, None, None] * Jr + (ds[live, None] * (r @ R.T))[:, :, None] * nw[:, None, :]
+        self.n_field_points = nf
+        return x, J, umax
+
+    def energy(self, q: np.ndarray, grad: bool = False):
+        """E [J]; with grad also g (d,) and the Gauss-Newton Hessian H (d, d)."""
+        x, J, umax = self.displaced(q, grad)
+        E = 0.0
+        gx = np.zeros_like(x) if grad else None
+        hx = np.zeros((len(x), 3, 3)) if grad else None
+        for st in self.stages:
+            xc = x[st.cand]
+            phi, n = st.collider.sdf_world(st.pose, xc)
+            pen = np.minimum(phi, 0.0)
+            ka = self.k_a[st.cand]
+            E += 0.5 * float(ka @ (pen * pen))
+            if grad:
+                hit = pen < 0
+                ih = st.cand[hit]
+                gx[ih] += (ka[hit] * pen[hit])[:, None] * n[hit]
+                hx[ih] += ka[hit, None, None] * n[hit, :, None] * n[hit, None, :]
+        self.last = (x, umax)
+        if not grad:
+            return E
+        gs = np.einsum("pji,pj->pi", J, gx)  # J^T g_x
+        g = self.BT @ gs.ravel()
+        act = np.flatnonzero(np.abs(hx).sum(axis=(1, 2)) > 0)
+        d = self.B.shape[1]
+        if len(act) == 0:
+            return E, g, np.zeros((d, d))
+        Ja = J[act]
+        Hs = np.einsum("pki,pkl,plj->pij", Ja, hx[act], Ja)
+        rows = (3 * act[:, None] + np.arange(3)).ravel()
+        Bp = self.B[rows]
+        blk = sp.bsr_matrix((Hs, np.arange(len(act)), np.arange(len(act) + 1)),
+                            shape=(3 * len(act), 3 * len(act)))
+        H = (Bp.T @ (blk @ Bp)).toarray()
+        return E, g, H
+
+    def report(self, names: list[str]) -> dict[str, ContactInfo]:
+        """Per-collider ContactInfo at the last evaluated state."""
+        out = {n: ContactInfo() for n in names}
+        if self.last is None:
+            return out
+        x = self.last[0]
+        for st in self.stages:
+            xc = x[st.cand]
+            phi, n = st.collider.sdf_world(st.pose, xc)
+            hit = phi < 0
+            if not hit.any():
+                continue
+            f = -(self.k_a[st.cand][hit] * phi[hit])[:, None] * n[hit]  # on the object, outward
+            out[st.name] = ContactInfo(True, int(hit.sum()), float(-phi[hit].min()),
+                                       f.sum(axis=0), xc[hit].copy())
+        return out

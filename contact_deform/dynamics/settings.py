@@ -1,0 +1,77 @@
+"""Simulation settings (config/sim.yaml): `default`, then per-scene overrides."""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..config import from_dict, read_yaml
+from ..errors import ConfigError
+
+
+@dataclass
+class SimConfig:
+    """Runtime dynamics settings; the meaning and units of each field are in config/sim.yaml."""
+
+    dt: float = 1.0 / 90.0
+    substeps: int = 1
+    newton_iterations: int = 4
+    newton_tolerance: float = 1e-10
+    line_search_steps: int = 8
+    elastic_hessian_every: int = 1
+    contact_stiffness: float = 2.0e7
+    damping_mass: float = 0.5
+    damping_stiffness: float = 0.002
+    gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)
+    kinematic_bones: bool = False
+    bone_spring_frequency: float = 30.0
+    tether_frequency: float = 0.0
+    culling: bool = True
+    reach: float = 0.02
+    reach_margin: float = 0.01
+    taper_width: float = 0.006
+    cubature_elements: int = 240
+    cubature_poses: int = 8
+    cubature_seed: int = 0
+    max_contact_displacement: float = 0.05
+    displacement_limit_factor: float = 1.25
+    max_vertex_step: float = 0.05
+    max_kinetic_energy: float = 50.0
+    recovery_substeps: int = 4
+
+    def __post_init__(self) -> None:
+        checks = {
+            "dt": self.dt > 0, "substeps": self.substeps >= 1,
+            "newton_iterations": self.newton_iterations >= 1,
+            "line_search_steps": self.line_search_steps >= 0,
+            "contact_stiffness": self.contact_stiffness >= 0,
+            "damping_mass": self.damping_mass >= 0, "damping_stiffness": self.damping_stiffness >= 0,
+            "reach": self.reach > 0, "taper_width": 0 < self.taper_width <= self.reach,
+            "reach_margin": self.reach_margin >= 0, "max_vertex_step": self.max_vertex_step > 0,
+            "recovery_substeps": self.recovery_substeps >= 1,
+        }
+        bad = [k for k, ok in checks.items() if not ok]
+        if bad:
+            raise ConfigError(f"SimConfig: out of range: " + ", ".join(
+                f"{k}={getattr(self, k)!r}" for k in bad) + " (taper_width must lie in (0, reach])")
+        if len(tuple(self.gravity)) != 3:
+            raise ConfigError(f"SimConfig.gravity: expected 3 numbers, found {self.gravity!r}")
+
+    @classmethod
+    def load(cls, path: str | Path | None = None, scene: str | None = None) -> "SimConfig":
+        """Settings from ``path`` (default config/sim.yaml): `default`, overridden by
+        `scenes.<scene>` when the scene has a section."""
+        path = path or "sim.yaml"
+        data = read_yaml(path)
+        merged = dict(data.get("default", {}))
+        scenes = data.get("scenes", {}) or {}
+        if scene is not None and scene in scenes:
+            merged.update(scenes[scene] or {})
+        unknown = set(data) - {"default", "scenes"}
+        if unknown:
+            raise ConfigError(f"{path}: unknown top-level keys {sorted(unknown)}; "
+                              "expected 'default' and 'scenes'")
+        return from_dict(cls, merged, f"{Path(path).name}:{scene or 'default'}")
+
+    def replace(self, **kw) -> "SimConfig":
+        return dataclasses.replace(self, **kw)

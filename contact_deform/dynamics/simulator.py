@@ -1,0 +1,450 @@
+"""The runtime Simulator: implicit subspace dynamics with the learned contact field (method.md Sec. 4;
+the paper's Section 5 is not in our text, so this is our design).
+
+Backward Euler as an energy minimisation over the free subspace dofs q (Martin et al. 2011,
+"Example-based elastic materials", variational implicit Euler):
+
+    q_{n+1} = argmin_q  1/(2h^2) |q - q_n - h v_n|^2_M + 1/(2h) |q - q_n|^2_D
+                        + E_el(q) - f_g.q + 1/2 |q - q_T|^2_K + E_contact(q)
+
+- M = B^T M_lumped B (constant, precomputed), f_g = B^T M_lumped g;
+- D = alpha M + beta K_0 (Rayleigh, K_0 the rest reduced stiffness);
+- E_el: reduced Stable Neo-Hookean on cubature tets (``reduced.py``);
+- K: springs of bones to their FK targets q_T (skeleton scenes; 12 dofs per bone,
+  mass-weighted) and an optional tether of free handles to rest;
+- E_contact: penalty on x_s + u against every collider in reach (``contact.py``).
+
+Newton iterations on the dense (d x d) system with a backtracking (Armijo) line search.
+A frame whose result is non-finite or implausible is retried with more substeps, then
+without the learned fields, then held; the failed output is never returned as ok.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+
+from ..errors import ConfigError, SceneError
+from ..geometry import Pose, axis_angle_to_matrix, matrix_to_axis_angle
+from ..subspace.base import FRAME
+from .contact import ColliderStage, ContactInfo, RadialField, SurfaceContact
+from .reduced import ReducedElastic
+from .settings import SimConfig
+
+__all__ = ["Simulator", "SimConfig", "StepResult", "ContactInfo", "RadialField"]
+
+
+@dataclass
+class StepResult:
+    """One frame's output.
+
+    vertices: (k, 3) float64 deformed render surface, world [m] (x_s + u)
+    t: simulation time after the step [s]
+    ok: the vertices are a valid simulation result (finite, plausible)
+    recovered: the frame needed a retry with more substeps
+    fallback: the frame was solved without the learned fields, or held (then ok is False)
+    step_seconds: wall time of step() [s]
+    contacts: collider name -> ContactInfo
+    max_displacement: largest learned contact displacement |u| this frame [m]
+    """
+
+    vertices: np.ndarray
+    t: float
+    ok: bool
+    recovered: bool
+    fallback: bool
+    step_seconds: float
+    contacts: dict[str, ContactInfo]
+    max_displacement: float
+    field_points: int = 0
+    newton_iterations: int = 0
+
+
+def _vertex_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """(k,) lumped vertex areas [m^2]: a third of each incident triangle's area."""
+    a = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
+    return np.bincount(F.ravel(), weights=np.repeat(a / 3.0, 3), minlength=len(V))
+
+
+def _interp_pose(a: Pose, b: Pose, s: float) -> Pose:
+    """Pose a -> b at fraction s (translation linear, rotation along the geodesic)."""
+    if s >= 1.0:
+        return b
+    w = matrix_to_axis_angle(a.R.T @ b.R)
+    return Pose(a.R @ axis_angle_to_matrix(s * w), (1 - s) * a.t + s * b.t)
+
+
+class Simulator:
+    """Subspace dynamics of one scene with per-collider learned contact fields.
+
+    scene: a contact_deform.scenes.Scene (or any object with its attributes);
+    fields: collider name -> FieldRuntime-like (prepare / evaluate) or None (subspace only);
+    config: SimConfig; material: optional override of the scene's material.
+    """
+
+    def __init__(self, scene, fields: dict | None = None, config: SimConfig | None = None,
+                 material=None):
+        self.scene = scene
+        self.config = cfg = config or SimConfig.load(scene=getattr(scene, "name", None))
+        self.fields = {n: (fields or {}).get(n) for n in scene.colliders}
+        unknown = set(fields or {}) - set(scene.colliders)
+        if unknown:
+            raise ConfigError(f"fields for unknown colliders {sorted(unknown)}; the scene has "
+                              f"{sorted(scene.colliders)}")
+        self.material = material or scene.material
+        sub = scene.subspace
+        self.subspace = sub
+        d = sub.n_dof
+        self.collider_names = list(scene.colliders)
+        self.skeleton = getattr(scene, "skeleton", None)
+        self.joint_names = list(self.skeleton.dof_names) if self.skeleton is not None else []
+        # ---- static reduced model (built and checked once) ----
+        mass = scene.mesh.lumped_masses(self.material.density)  # (n,) [kg]
+        m3 = np.repeat(mass, 3)
+        B = sub.basis  # (3n, d)
+        self.M = (B.T @ sp.diags(m3) @ B).toarray()  # (d, d) reduced mass
+        self.f_g = B.T @ (m3 * np.tile(np.asarray(cfg.gravity, float), len(mass)))  # (d,)
+        self.elastic, self.cubature = ReducedElastic.with_cubature(
+            scene.mesh, self.material, sub, cfg.cubature_elements, seed=cfg.cubature_seed,
+            n_poses=cfg.cubature_poses, skeleton=self.skeleton)
+        self.q_rest = sub.rest_state()
+        _, _, K0 = self.elastic.energy_gradient_hessian(self.q_rest)
+        self.D = cfg.damping_mass * self.M + cfg.damping_stiffness * K0  # (d, d) Rayleigh
+        # render surface: x_s = E (B q + o), E the barycentric embedding
+        surf = scene.surface
+        Ek = sp.kron(sp.csr_matrix(surf.embed), sp.eye(3), format="csr")
+        self.B_surf = (Ek @ B).tocsr()  # (3k, d)
+        self.o_surf = Ek @ sub.offset  # (3k,)
+        self.W_surf = sp.csr_matrix(scene.render_weights())  # (k, H) Eq. 4 weights
+        self.surface_faces = np.asarray(surf.faces)
+        self.rest_vertices = (self.B_surf @ self.q_rest + self.o_surf).reshape(-1, 3)
+        self.areas = _vertex_areas(self.rest_vertices, self.surface_faces)  # (k,) [m^2]
+        # ---- which dofs are solved ----
+        self.bone_dofs = np.zeros(d, bool)  # dofs pulled to (or set to) the FK targets
+        if self.skeleton is not None:
+            nb = len(self.skeleton.fk(np.zeros(len(self.joint_names))))
+            for h in range(min(nb, sub.n_handles)):
+                self.bone_dofs[sub.offsets[h]:sub.offsets[h + 1]] = True
+        self.prescribed = sub.fixed_dofs() | (self.bone_dofs if cfg.kinematic_bones else False)
+        self.free = ~self.prescribed
+        self.K_spring = np.zeros((d, d))
+        self._add_springs(cfg.bone_spring_frequency if not cfg.kinematic_bones else 0.0,
+                          self.bone_dofs)
+        self._add_springs(cfg.tether_frequency, ~self.bone_dofs & self.free)
+        self._size = float(np.linalg.norm(np.ptp(self.rest_vertices, axis=0)))
+        self.stats = {"steps": 0, "recovered": 0, "fallback": 0, "failed": 0}
+        self._He = None  # (d, d) lagged elastic Hessian
+        self._n_substeps = 0
+        self.reset()
+
+    def _add_springs(self, freq: float, mask: np.ndarray) -> None:
+        """Mass-weighted springs omega^2 M_hh on each handle block in ``mask`` (natural
+        frequency ``freq`` [Hz] for that handle alone)."""
+        if freq <= 0 or not mask.any():
+            return
+        w2 = (2 * np.pi * freq) ** 2
+        sub = self.subspace
+        for h in range(sub.n_handles):
+            a, b = sub.offsets[h], sub.offsets[h + 1]
+            if mask[a:b].all():
+                self.K_spring[a:b, a:b] += w2 * self.M[a:b, a:b]
+
+    # ---- construction helpers -------------------------------------------------------------
+    @classmethod
+    def from_scene_name(cls, name: str, variant: str = "full", models="default",
+                        config: SimConfig | None = None) -> "Simulator":
+        """Build the scene and load its fields: ``models`` "default" (shipped
+        models/<scene>_<collider>.pt where present), a dict name -> path/runtime, or None."""
+        from ..scenes import build_scene
+
+        scene = build_scene(name, variant)
+        fields = load_fields(scene, models)
+        return cls(scene, fields, config or SimConfig.load(scene=name))
+
+    # ---- inputs ---------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Back to rest, t = 0, colliders parked far away, joint targets at zero."""
+        d = self.subspace.n_dof
+        self.angles = np.zeros(len(self.joint_names))
+        self.q_target = self._target(self.angles)
+        self.q = self.q_target.copy()
+        self.v = np.zeros(d)
+        self.t = 0.0
+        far = Pose(np.eye(3), np.array([0.0, 0.0, 1e3]))
+        self.poses = {n: far for n in self.collider_names}
+        self._prev_poses = dict(self.poses)
+        self._prev_target = self.q_target.copy()
+        self.vertices = self.rest_vertices.copy()
+
+    def _target(self, angles: np.ndarray) -> np.ndarray:
+        """(d,) state: bones at FK(angles), other handles at rest."""
+        q = self.q_rest.copy()
+        if self.skeleton is not None:
+            F = self.skeleton.fk(angles)
+            qb = self.subspace.state_from_frames(
+                np.concatenate([F, self.subspace.frames(self.q_rest)[len(F):]]))
+            q[self.bone_dofs] = qb[self.bone_dofs]
+        return q
+
+    def set_collider_pose(self, name: str, pose: Pose) -> None:
+        if name not in self.poses:
+            raise ConfigError(f"unknown collider {name!r}; expected one of {self.collider_names}")
+        self.poses[name] = pose
+
+    def set_joint_targets(self, targets: dict[str, float]) -> list[str]:
+        """Set named joint angles [rad]; returns the names that are not joints (ignored)."""
+        index = {n: i for i, n in enumerate(self.joint_names)}
+        unknown = [n for n in targets if n not in index]
+        for n, v in targets.items():
+            if n in index:
+                self.angles[index[n]] = float(v)
+        if self.skeleton is not None:
+            self.q_target = self._target(self.angles)
+        return unknown
+
+    # ---- the step -------------------------------------------------------------------------
+    def step(self) -> StepResult:
+        """Advance one frame of ``config.dt`` (see the module docstring for recovery)."""
+        t0 = time.perf_counter()
+        cfg = self.config
+        state = (self.q.copy(), self.v.copy())
+        attempts = [(cfg.substeps, True, False), (cfg.substeps * cfg.recovery_substeps, True, True),
+                    (cfg.substeps * cfg.recovery_substeps, False, True)]
+        res = None
+        for n_sub, use_fields, retry in attempts:
+            self.q, self.v = state[0].copy(), state[1].copy()
+            out = self._advance(n_sub, use_fields)
+            if out is not None:
+                res = out
+                break
+        self.stats["steps"] += 1
+        recovered = retry and res is not None
+        fallback = res is not None and not use_fields
+        if res is None:  # hold the last good state, at rest velocity; not ok
+            self.q, self.v = state[0], np.zeros_like(state[1])
+            self.stats["failed"] += 1
+            verts, contacts, umax, nf, nit = self.vertices.copy(), {n: ContactInfo() for n in
+                                                                    self.collider_names}, 0.0, 0, 0
+            ok = False
+        else:
+            verts, contacts, umax, nf, nit = res
+            self.vertices = verts
+            ok = True
+        self.stats["recovered"] += int(recovered and not fallback)
+        self.stats["fallback"] += int(fallback or res is None)
+        self._prev_poses = dict(self.poses)
+        self._prev_target = self.q_target.copy()
+        self.t += cfg.dt
+        return StepResult(verts.copy() if ok else verts, self.t, ok, bool(recovered),
+                          bool(fallback or not ok), time.perf_counter() - t0, contacts, umax, nf, nit)
+
+    def _advance(self, n_sub: int, use_fields: bool):
+        """Run n_sub substeps from (self.q, self.v); None if the result is not acceptable."""
+        cfg = self.config
+        h = cfg.dt / n_sub
+        nit = 0
+        contact = None
+        for s in range(1, n_sub + 1):
+            frac = s / n_sub
+            poses = {n: _interp_pose(self._prev_poses[n], self.poses[n], frac) for n in self.poses}
+            q_t = (1 - frac) * self._prev_target + frac * self.q_target
+            with np.errstate(all="ignore"):
+                q_new, contact, it = self._substep(h, poses, q_t, use_fields)
+            nit += it
+            if q_new is None:
+                return None
+            self.v = (q_new - self.q) / h
+            self.q = q_new
+        xs = (self.B_surf @ self.q + self.o_surf).reshape(-1, 3)
+        umax, nf = 0.0, 0
+        contacts = {n: ContactInfo() for n in self.collider_names}
+        if contact is not None:
+            x_A, umax = contact.last
+            xs[contact.active] = x_A
+            nf = contact.n_field_points
+            contacts = contact.report(self.collider_names)
+        # plausibility (Sec. 4 "stability is part of the method")
+        if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(self.v))):
+            return None
+        if np.max(np.abs(xs - self.vertices)) > cfg.max_vertex_step:
+            return None
+        if 0.5 * self.v @ self.M @ self.v > cfg.max_kinetic_energy:
+            return None
+        return xs, contacts, umax, nf, nit
+
+    def _contact_stage(self, q_pred: np.ndarray, poses: dict, use_fields: bool):
+        """SurfaceContact over the points a collider can reach this substep, or None."""
+        cfg = self.config
+        xs = (self.B_surf @ q_pred + self.o_surf).reshape(-1, 3)
+        lo, hi = xs.min(axis=0), xs.max(axis=0)
+        frames = None
+        stages, cands = [], []
+        for name in self.collider_names:
+            col, pose = self.scene.colliders[name], poses[name]
+            fld = self.fields[name] if use_fields else None
+            reach = col.radius + cfg.reach
+            if fld is not None and getattr(fld, "reach", None):
+                reach = float(fld.reach)
+            if cfg.culling:
+                bound = max(reach, col.radius) + cfg.reach_margin
+                gap = np.maximum(np.maximum(lo - pose.t, pose.t - hi), 0.0)
+                if gap @ gap > bound * bound:  # the bounding sphere cannot reach the object's box
+                    continue
+                dd = xs - pose.t
+                idx = np.flatnonzero(np.einsum("ij,ij->i", dd, dd) < bound * bound)
+                if len(idx) == 0:
+                    continue
+            else:  # reference mode: every collider, every point, no taper
+                reach = np.inf
+                idx = np.arange(len(xs))
+            if fld is not None:
+                if frames is None:
+                    frames = self.subspace.frames(self.q)
+                fld.prepare(frames, pose.R, pose.t)
+            stages.append(ColliderStage(name, col, pose, fld, reach, self._limit(fld), idx))
+            cands.append(idx)
+        if not stages:
+            return None
+        active = np.unique(np.concatenate(cands))
+        for st in stages:
+            st.cand = np.searchsorted(active, st.cand)
+        rows = (3 * active[:, None] + np.arange(3)).ravel()
+        sc = SurfaceContact(self.B_surf[rows], self.o_surf[rows], self.W_surf[active],
+                            self.areas[active], stages, cfg.contact_stiffness, cfg.taper_width)
+        sc.active = active
+        return sc
+
+    def _limit(self, fld) -> float:
+        if fld is None:
+            return np.inf
+        m = getattr(fld, "max_displacement", None)
+        if m is None:
+            m = (getattr(fld, "meta", None) or {}).get("max_displacement")
+        cfg = self.config
+        return cfg.displacement_limit_factor * float(m) if m else cfg.max_contact_displacement
+
+    def _substep(self, h: float, poses: dict, q_t: np.ndarray, use_fields: bool):
+        """One backward-Euler substep: (q_{n+1} or None, SurfaceContact | None, iterations)."""
+        cfg = self.config
+        q_n, v_n = self.q, self.v
+        q_pred = q_n + h * v_n
+        pres = self.prescribed
+        q = q_pred.copy()
+        q[pres] = q_t[pres]  # anchors (q_t = rest there) and kinematic bones
+        contact = self._contact_stage(q, poses, use_fields)
+        Mh = self.M / (h * h) + self.D / h
+        free = self.free
+
+        def total(q, grad):
+            dq = q - q_pred
+            dn = q - q_n
+            ds = q - q_t
+            E = (0.5 / (h * h)) * dq @ self.M @ dq + (0.5 / h) * dn @ self.D @ dn \
+                - self.f_g @ q + 0.5 * ds @ self.K_spring @ ds
+            if grad:
+                if refresh[0]:  # modified Newton: the elastic Hessian is lagged (see SimConfig)
+                    Ee, ge, self._He = self.elastic.energy_gradient_hessian(q)
+                    refresh[0] = False
+                else:
+                    Ee, ge = self.elastic.energy_gradient(q)
+                g = self.M @ dq / (h * h) + self.D @ dn / h - self.f_g + self.K_spring @ ds + ge
+                H = Mh + self.K_spring + self._He
+            else:
+                Ee = self.elastic.energy(q)
+            E += Ee
+            if contact is not None:
+                if grad:
+                    Ec, gc, Hc = contact.energy(q, grad=True)
+                    g += gc
+                    H += Hc
+                else:
+                    Ec = contact.energy(q)
+                E += Ec
+            return (E, g, H) if grad else E
+
+        every = self.config.elastic_hessian_every
+        refresh = [self._He is None or every <= 1 or self._n_substeps % every == 0]
+        self._n_substeps += 1
+        it = 0
+        last_eval_at_q = False
+        for it in range(1, cfg.newton_iterations + 1):
+            E, g, H = total(q, True)
+            last_eval_at_q = True
+            if not np.isfinite(E):
+                return None, contact, it
+            gf = g[free]
+            Hf = H[np.ix_(free, free)]
+            try:
+                c = scipy.linalg.cho_factor(Hf, check_finite=False)
+                dx = -scipy.linalg.cho_solve(c, gf, check_finite=False)
+            except (np.linalg.LinAlgError, ValueError):
+                shift = 1e-8 * np.trace(Hf) / max(len(Hf), 1) + 1e-12
+                dx = -np.linalg.solve(Hf + shift * np.eye(len(Hf)), gf)
+            dec = -gf @ dx
+            if not np.isfinite(dec) or dec < 0:
+                return None, contact, it
+            if 0.5 * dec < cfg.newton_tolerance:
+                break
+            alpha = 1.0
+            accepted = False
+            for _ in range(cfg.line_search_steps + 1):
+                qn = q.copy()
+                qn[free] += alpha * dx
+                En = total(qn, False)
+                last_eval_at_q = False
+                if np.isfinite(En) and En <= E - 1e-4 * alpha * dec:
+                    q = qn
+                    accepted = True
+                    last_eval_at_q = True
+                    break
+                alpha *= 0.5
+            if not accepted:
+                if not refresh[0] and every > 1:  # a stale Hessian: refresh and try again
+                    refresh[0] = True
+                    continue
+                break
+        if contact is not None and not last_eval_at_q:
+            contact.energy(q)  # so contact.last describes the returned state
+        if not np.all(np.isfinite(q)):
+            return None, contact, it
+        return q, contact, it
+
+    # ---- diagnostics ----------------------------------------------------------------------
+    def kinetic_energy(self) -> float:
+        return float(0.5 * self.v @ self.M @ self.v)
+
+    def elastic_energy(self) -> float:
+        return self.elastic.energy(self.q)
+
+
+def load_fields(scene, models) -> dict:
+    """collider name -> field runtime (or None) for ``models``: None, "default" (shipped files
+    contact_deform/models/<scene>_<collider>.pt where present), or a dict name -> path | runtime."""
+    if models is None:
+        return {n: None for n in scene.colliders}
+    from ..paths import models_dir
+
+    if models == "default":
+        models = {n: models_dir() / f"{scene.name}_{n}.pt" for n in scene.colliders}
+        models = {n: p for n, p in models.items() if p.exists()}
+    if not isinstance(models, dict):
+        raise ConfigError(f"models must be None, 'default' or a dict, found {type(models).__name__}")
+    out = {n: None for n in scene.colliders}
+    for n, m in models.items():
+        if n not in scene.colliders:
+            raise SceneError(f"model for unknown collider {n!r}; scene {scene.name!r} has "
+                             f"{sorted(scene.colliders)}")
+        if m is None or hasattr(m, "evaluate"):
+            out[n] = m
+            continue
+        from ..field.checkpoint import load_field  # refuses another scene's checkpoint
+
+        rt = load_field(m, scene=scene)
+        trained_for = getattr(rt, "collider_name", None)
+        if trained_for not in (None, n):
+            raise SceneError(f"{m}: trained for collider {trained_for!r}, asked for {n!r}")
+        out[n] = rt
+    return out

@@ -1,0 +1,404 @@
+"""Quasi-static penalty-contact FEM solves: plain full space and null space of a subspace.
+
+Paper Section 4.3: ground-truth contact displacements d are computed with the subspace
+state held fixed, x = x_s(q) + d, d restricted to the null space of the basis U
+(U^T d = 0), by Newton iterations whose linear solves are the filtered PCG of Ascher &
+Boxerman 2003 (``pcg.py``). The same Newton loop without the constraint is the plain
+full-space solver (verification against Hertz, speed baseline), and with a KKT solve it
+is the Lagrange-multiplier reference.
+
+Problem: minimise E(d) = E_elastic(x_s + d) + E_contact(x_s + d) over the free dofs
+(Dirichlet nodes / dofs eliminated: d = 0 there), optionally subject to C^T d = 0 with
+C = U restricted to the free dofs.
+
+Convergence (documented criteria, all in ``SolverSettings``):
+  residual  ||S g||_2 <= newton_rtol * f_scale, where g is the gradient of the total
+            energy on the free dofs, S the null-space projector (I for the full solve) and
+            f_scale = max(sum_i |f_contact,i| + sum_i |f_elastic,i|, force_floor * E h^2):
+            the total magnitude of the nodal contact and elastic forces on the free nodes
+            (at a contact equilibrium the contact forces are balanced by elastic ones; the
+            elastic term also scales the no-contact relaxation of a non-equilibrium x_s);
+  step      after a line-search step alpha p: max_node |alpha p| <= newton_xtol * h
+            (h = mean edge length) together with a residual below 100 x the tolerance
+            also counts as converged (the residual is then dominated by round-off);
+  stop      otherwise after max_iterations (converged = False) or when the line search
+            cannot decrease the energy.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Sequence
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spl
+
+from ..colliders import Collider
+from ..errors import SolverError
+from ..geometry import Pose
+from ..mesh import TetMesh
+from .contact import PenaltyContact, surface_areas
+from .elastic import ElasticModel
+from .material import Material
+from .pcg import (BlockJacobiPreconditioner, LUPreconditioner, NullSpaceProjector,
+                  SchurPreconditioner, factor_spd, projected_pcg)
+
+
+@dataclass
+class SolverSettings:
+    """Newton / line-search / CG / contact settings (see the module docstring)."""
+
+    newton_rtol: float = 1e-6  # ||S g|| <= newton_rtol * f_scale
+    newton_xtol: float = 1e-8  # step criterion, relative to the mean edge length h
+    max_iterations: int = 60
+    force_floor: float = 1e-9  # f_scale >= force_floor * young * h^2 [N] (no contact)
+    cg_rtol: float = 1e-3  # inexact Newton: relative CG residual (also capped below)
+    cg_max_iterations: int = 300
+    preconditioner: str = "schur"  # schur | lu | jacobi (null-space PCG)
+    precond_shift: float = 1e-8  # relative diagonal shift of factored Hessians (rigid modes)
+    refactor_cg_iterations: int = 0  # reuse the preconditioner while the last CG took at
+    #                                   most this many iterations (0: refactor every time)
+    penalty: float | None = None  # penalty stiffness k [Pa/m]; None: penalty_scale * E / h
+    penalty_scale: float = 100.0
+    area_weighted: bool = True  # a_i = lumped rest surface area; False: a_i = 1, k in N/m
+    curvature: bool = False  # add the collider-curvature term to the contact Hessian
+    load_steps: int = 1  # split a single pose into this many depth steps (warm-started)
+    ls_c1: float = 1e-4  # Armijo constant of the backtracking line search
+    ls_shrink: float = 0.5
+    ls_max: int = 40
+
+
+@dataclass
+class FemResult:
+    """One quasi-static contact solution.
+
+    x: (n, 3) world nodes; d: (n, 3) extra displacement x - x_s (world) [m];
+    force: (3,) total contact force the collider applies to the object [N] (world).
+    """
+
+    x: np.ndarray
+    d: np.ndarray
+    force: np.ndarray
+    iterations: int
+    cg_iterations: int
+    residual: float  # final ||S g|| / f_scale
+    converged: bool
+    seconds: float
+    max_penetration: float  # [m], over the surface nodes
+    energy: float = 0.0  # total energy at the solution [J]
+    factorizations: int = 0
+    constraint_violation: float = 0.0  # ||U^T d|| / ||d|| (null-space solves)
+    contact_nodes: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+
+def mean_edge_length(mesh: TetMesh) -> float:
+    e = mesh.edges()
+    return float(np.mean(np.linalg.norm(mesh.nodes[e[:, 1]] - mesh.nodes[e[:, 0]], axis=1)))
+
+
+def free_dof_mask(n: int, fixed_nodes=None, fixed_dofs=None) -> np.ndarray:
+    """(3n,) bool, True where the dof is free. fixed_dofs: (3n,) bool or dof indices."""
+    free = np.ones(3 * n, bool)
+    if fixed_nodes is not None and len(fixed_nodes):
+        fn = np.asarray(fixed_nodes, dtype=np.int64)
+        free[(3 * fn[:, None] + np.arange(3)).ravel()] = False
+    if fixed_dofs is not None:
+        fd = np.asarray(fixed_dofs)
+        if fd.dtype == bool:
+            if fd.shape != (3 * n,):
+                raise SolverError(f"fixed_dofs mask must be ({3 * n},), got {fd.shape}")
+            free &= ~fd
+        else:
+            free[fd.astype(np.int64)] = False
+    return free
+
+
+class ContactProblem:
+    """Energy, gradient and Hessian of elastic + penalty energy on the free dofs.
+
+    x = x_base + d; d (N_f,) free-dof displacement (zero on Dirichlet dofs)."""
+
+    def __init__(self, elastic: ElasticModel, free: np.ndarray, settings: SolverSettings):
+        mesh = elastic.mesh
+        self.elastic = elastic
+        self.n = mesh.n_nodes
+        self.free = np.flatnonzero(free)  # (N_f,) dof indices
+        self.h = mean_edge_length(mesh)
+        self.settings = settings
+        young = elastic.material.young
+        self.k = settings.penalty if settings.penalty is not None else \
+            settings.penalty_scale * young / self.h
+        self.contact_nodes = mesh.surface_nodes  # (s,) candidate contact points
+        self.areas = (surface_areas(mesh.nodes, mesh.faces)[self.contact_nodes]
+                      if settings.area_weighted else np.ones(len(self.contact_nodes)))
+        self.f_floor = settings.force_floor * young * self.h ** 2
+        # reduced CSR pattern: positions of the free x free entries in the full data
+        marker = elastic.matrix(np.arange(elastic.nnz, dtype=np.float64))
+        red = marker[self.free][:, self.free].tocsr()
+        red.sort_indices()
+        self.sel = red.data.astype(np.int64)
+        self.r_indices, self.r_indptr = red.indices, red.indptr
+        self.diag_pos = elastic.diag_block_pos[self.contact_nodes]  # (s, 3, 3)
+        self.x_base = mesh.nodes.copy()
+        self.contact: PenaltyContact | None = None
+
+    @property
+    def n_free(self) -> int:
+        return len(self.free)
+
+    def set_contact(self, x_base: np.ndarray, collider: Collider, pose: Pose) -> None:
+        self.x_base = np.asarray(x_base, dtype=np.float64).reshape(self.n, 3)
+        self.contact = PenaltyContact(collider, pose, self.k, self.areas,
+                                      curvature=self.settings.curvature)
+
+    def positions(self, d: np.ndarray) -> np.ndarray:
+        x = self.x_base.ravel().copy()
+        x[self.free] += d
+        return x.reshape(self.n, 3)
+
+    def energy(self, d: np.ndarray) -> float:
+        x = self.positions(d)
+        return self.elastic.energy(x) + self.contact.energy(x[self.contact_nodes])
+
+    def evaluate(self, d: np.ndarray):
+        """(E, g (N_f,), A (N_f, N_f) csr PSD, contact forces (s, 3), penetration (s,),
+        f_scale): f_scale = sum of nodal |contact force| + sum of nodal |elastic force| on the
+        free dofs (the force magnitude the convergence criterion is relative to)."""
+        x = self.positions(d)
+        Ee, ge, data = self.elastic.energy_gradient_hessian(x, project=True)
+        Ec, gc, Hc, pen = self.contact.all_terms(x[self.contact_nodes])
+        ge_free = np.zeros(3 * self.n)
+        ge_free[self.free] = ge[self.free]
+        f_scale = max(float(np.linalg.norm(gc, axis=1).sum())
+                      + float(np.linalg.norm(ge_free.reshape(-1, 3), axis=1).sum()), self.f_floor)
+        cdofs = (3 * self.contact_nodes[:, None] + np.arange(3)).ravel()
+        ge[cdofs] += gc.ravel()
+        data[self.diag_pos] += Hc
+        A = sp.csr_matrix((data[self.sel], self.r_indices, self.r_indptr),
+                          shape=(self.n_free, self.n_free))
+        return Ee + Ec, ge[self.free], A, -gc, pen, f_scale
+
+
+def _newton(prob: ContactProblem, d: np.ndarray, linear_solve, project, s: SolverSettings):
+    """Projected Newton with Armijo backtracking. Returns (d, stats dict)."""
+    E, g, A, fc, pen, f_scale = prob.evaluate(d)
+    it = cg_total = 0
+    converged = False
+    res = np.inf
+    for it in range(1, s.max_iterations + 1):
+        gp = project(g)
+        res = float(np.linalg.norm(gp)) / f_scale
+        if res <= s.newton_rtol:
+            converged = True
+            it -= 1
+            break
+        # inexact Newton: the CG tolerance tightens with the residual
+        p, cg_it = linear_solve(A, -gp, min(s.cg_rtol, 0.1 * res), 0.1 * s.newton_rtol * f_scale)
+        cg_total += cg_it
+        slope = float(g @ p)
+        if not slope < 0:  # not a descent direction: fall back to the projected gradient
+            p, slope = -gp, -float(gp @ gp)
+        alpha = 1.0
+        for _ in range(s.ls_max):
+            E_new = prob.energy(d + alpha * p)
+            if E_new <= E + s.ls_c1 * alpha * slope:
+                break
+            alpha *= s.ls_shrink
+        else:  # no decrease possible: stalled (round-off in the energy near the optimum)
+            converged = res <= 100 * s.newton_rtol
+            break
+        step = alpha * p
+        d = d + step
+        E, g, A, fc, pen, f_scale = prob.evaluate(d)
+        small_step = np.abs(step).max() <= s.newton_xtol * prob.h
+        if small_step:
+            gp = project(g)
+            res = float(np.linalg.norm(gp)) / f_scale
+            if res <= 100 * s.newton_rtol:
+                converged = True
+                break
+    else:
+        gp = project(g)
+        res = float(np.linalg.norm(gp)) / f_scale
+        converged = res <= s.newton_rtol
+    return d, dict(E=E, fc=fc, pen=pen, iterations=it, cg=cg_total, residual=res,
+                   converged=converged)
+
+
+def _result(prob: ContactProblem, d, st, t0, factorizations, violation=0.0) -> FemResult:
+    x = prob.positions(d)
+    dd = x - prob.x_base
+    return FemResult(x=x, d=dd, force=st["fc"].sum(axis=0), iterations=st["iterations"],
+                     cg_iterations=st["cg"], residual=st["residual"],
+                     converged=st["converged"], seconds=time.perf_counter() - t0,
+                     max_penetration=float(st["pen"].max(initial=0.0)), energy=st["E"],
+                     factorizations=factorizations, constraint_violation=violation,
+                     contact_nodes=prob.contact_nodes[st["pen"] > 0])
+
+
+def load_path(collider: Collider, pose: Pose, x_surface: np.ndarray, steps: int) -> list[Pose]:
+    """``steps`` poses ending at ``pose``: the collider retracted along the contact normal
+    of the deepest penetrating point by its depth, then advanced in equal steps."""
+    if steps <= 1:
+        return [pose]
+    phi, n = collider.sdf_world(pose, x_surface)
+    i = int(np.argmin(phi))
+    if phi[i] >= 0:
+        return [pose]
+    back = phi[i] * n[i]  # moving the collider by this vector brings point i to phi = 0
+    return [Pose(pose.R, pose.t + (1.0 - j / steps) * back) for j in range(1, steps + 1)]
+
+
+def _as_path(collider, pose, x_surface, settings) -> list[Pose]:
+    if isinstance(pose, Pose):
+        return load_path(collider, pose, x_surface, settings.load_steps)
+    return list(pose)
+
+
+def solve_full(mesh: TetMesh, material: Material, collider: Collider, pose,
+               fixed_nodes=None, settings: SolverSettings | None = None, x0=None,
+               fixed_dofs=None, elastic: ElasticModel | None = None) -> FemResult:
+    """Plain full-space quasi-static Newton (direct sparse solves) from the rest shape.
+
+    pose: a Pose, or a sequence of poses (a load path, each step warm-started; the result
+    is the last one, with iterations summed). x0: (n, 3) initial guess (warm start); the
+    Dirichlet dofs keep their x0 values (prescribed positions; default: rest). FemResult.d
+    is x - rest here. fixed_dofs: extra Dirichlet dofs ((3n,) bool
+    or indices), e.g. symmetry planes."""
+    s = settings or SolverSettings()
+    t0 = time.perf_counter()
+    el = elastic or ElasticModel(mesh, material)
+    prob = ContactProblem(el, free_dof_mask(mesh.n_nodes, fixed_nodes, fixed_dofs), s)
+    x_base = mesh.nodes if x0 is None else np.asarray(x0, dtype=np.float64).reshape(-1, 3)
+    d = np.zeros(prob.n_free)
+    n_fact = [0]
+
+    def direct(A, b, rtol, atol):
+        n_fact[0] += 1
+        return factor_spd(A, s.precond_shift).solve(b), 0
+
+    total_it = total_cg = 0
+    for p in _as_path(collider, pose, mesh.nodes[mesh.surface_nodes], s):
+        prob.set_contact(x_base, collider, p)
+        d, st = _newton(prob, d, direct, lambda v: v, s)
+        total_it += st["iterations"]
+        total_cg += st["cg"]
+    st.update(iterations=total_it, cg=total_cg)
+    res = _result(prob, d, st, t0, n_fact[0])
+    res.d = res.x - mesh.nodes  # full solve: displacement from the rest shape
+    return res
+
+
+class NullSpaceSolver:
+    """Quasi-static contact with the subspace state held fixed (paper Section 4.3).
+
+    basis: (3n, k) sparse subspace basis U (x.ravel() = U q + offset); fixed_nodes:
+    Dirichlet nodes (d = 0); method: "pcg" (filtered PCG, Ascher & Boxerman 2003) or
+    "kkt" (Lagrange multipliers, direct KKT solves; the verification reference).
+    Reusable across many solves (pattern, projector, penalty set up once)."""
+
+    def __init__(self, mesh: TetMesh, material: Material, basis: sp.spmatrix, fixed_nodes=None,
+                 settings: SolverSettings | None = None, method: str = "pcg",
+                 elastic: ElasticModel | None = None):
+        self.mesh = mesh
+        self.settings = settings or SolverSettings()
+        if method not in ("pcg", "kkt"):
+            raise SolverError(f"method must be 'pcg' or 'kkt', got {method!r}")
+        if self.settings.preconditioner not in ("schur", "lu", "jacobi"):
+            raise SolverError("preconditioner must be schur | lu | jacobi, got "
+                              f"{self.settings.preconditioner!r}")
+        self.method = method
+        basis = sp.csr_matrix(basis)
+        if basis.shape[0] != 3 * mesh.n_nodes:
+            raise SolverError(f"basis must have {3 * mesh.n_nodes} rows, got {basis.shape[0]}")
+        self.elastic = elastic or ElasticModel(mesh, material)
+        free = free_dof_mask(mesh.n_nodes, fixed_nodes)
+        self.prob = ContactProblem(self.elastic, free, self.settings)
+        self.C = basis[self.prob.free]  # (N_f, k): U^T d = C^T d_free since d = 0 elsewhere
+        self.S = NullSpaceProjector(self.C)
+        self._kkt_C = None
+        self._M = None  # lagged preconditioner (kept across solves when allowed)
+        self._last_cg = np.inf
+
+    def _make_preconditioner(self, A):
+        p = self.settings.preconditioner
+        shift = self.settings.precond_shift
+        if p == "schur":
+            return SchurPreconditioner(A, self.C, shift)
+        if p == "lu":
+            return LUPreconditioner(A, shift)
+        return BlockJacobiPreconditioner(A)
+
+    def _pcg_solve(self, A, b, rtol, atol, counter):
+        s = self.settings
+        reuse = (self._M is not None and s.refactor_cg_iterations > 0
+                 and self._last_cg <= s.refactor_cg_iterations)
+        if not reuse:
+            self._M = self._make_preconditioner(A)
+            counter[0] += 1
+        x, it, rn = projected_pcg(A, b, self.S, self._M, rtol, atol, s.cg_max_iterations)
+        if reuse and rn > max(rtol * np.linalg.norm(b), atol):  # lagged one failed: refresh
+            self._M = self._make_preconditioner(A)
+            counter[0] += 1
+            x, it2, rn = projected_pcg(A, b, self.S, self._M, rtol, atol, s.cg_max_iterations)
+            it += it2
+        self._last_cg = it
+        return x, it
+
+    def _kkt_solve(self, A, b, rtol, atol, counter):
+        if self._kkt_C is None:  # independent constraint columns (range of C)
+            Ginv = self.S.Ginv
+            Cr = self.C @ Ginv.V if Ginv.V is not None else self.C
+            self._kkt_C = sp.csr_matrix(Cr)
+        Cr = self._kkt_C
+        K = sp.bmat([[A, Cr], [Cr.T, None]], format="csc")
+        counter[0] += 1
+        sol = spl.splu(K).solve(np.concatenate([b, np.zeros(Cr.shape[1])]))
+        return sol[: len(b)], 0
+
+    def solve(self, x_s: np.ndarray, collider: Collider, pose, d0=None) -> FemResult:
+        """x_s: (n, 3) subspace positions (world); pose: a Pose or a load path of poses;
+        d0: (n, 3) warm start (projected into the null space). Returns the last result."""
+        t0 = time.perf_counter()
+        prob = self.prob
+        x_s = np.asarray(x_s, dtype=np.float64).reshape(-1, 3)
+        d = np.zeros(prob.n_free) if d0 is None else \
+            self.S(np.asarray(d0, dtype=np.float64).ravel()[prob.free])
+        counter = [0]
+        lin = self._pcg_solve if self.method == "pcg" else self._kkt_solve
+        total_it = total_cg = 0
+        for p in _as_path(collider, pose, x_s[self.mesh.surface_nodes], self.settings):
+            prob.set_contact(x_s, collider, p)
+            d, st = _newton(prob, d, lambda A, b, r, a: lin(A, b, r, a, counter), self.S,
+                            self.settings)
+            total_it += st["iterations"]
+            total_cg += st["cg"]
+        st.update(iterations=total_it, cg=total_cg)
+        return _result(prob, d, st, t0, counter[0], self.S.violation(d))
+
+    def solve_sequence(self, x_s: np.ndarray, collider: Collider, poses: Sequence[Pose],
+                       d0=None) -> list[FemResult]:
+        """One result per pose (e.g. increasing depths at one contact), each warm-started
+        from the previous solution."""
+        out = []
+        d = d0
+        for p in poses:
+            r = self.solve(x_s, collider, p, d)
+            out.append(r)
+            d = r.d
+        return out
+
+
+def solve_lagrange(mesh: TetMesh, material: Material, basis: sp.spmatrix, fixed_nodes,
+                   x_s: np.ndarray, collider: Collider, pose,
+                   settings: SolverSettings | None = None, d0=None) -> FemResult:
+    """The null-space problem solved with Lagrange multipliers (KKT with U^T d = 0):
+    for verification on small meshes."""
+    return NullSpaceSolver(mesh, material, basis, fixed_nodes, settings, method="kkt").solve(
+        x_s, collider, pose, d0)
+
+
+def with_settings(settings: SolverSettings, **changes) -> SolverSettings:
+    """A copy of ``settings`` with fields changed."""
+    return replace(settings, **changes)

@@ -1,0 +1,280 @@
+"""The contact-centric displacement field (paper Sections 3.2 to 3.4, 4.1).
+
+    r(z, T_c^-1 x, X) = MLP([ z ; W(X) rel ])        Eq. 4, W(X) = diag(U(X))
+    u = R_c r                                          Eq. 2
+
+- z (3,): the subspace-deformed point in the collider frame, normalised per entry;
+- rel (H, 12): every handle frame in the collider frame (Eq. 3), normalised per entry,
+  each handle's 12 numbers multiplied by the point's own subspace weight w_h(X)
+  (``sparse=True``, Eq. 4), or not at all (``sparse=False``: the dense ablation, Eq. 3);
+- a fully connected MLP with tanh (Sec. 4.1), output the collider-frame displacement r (3,),
+  normalised by a per-axis scale.
+
+The first layer is linear, so its handle part is sum_h w_h(X) (A_h f_h) with A_h the
+(12, width) block of handle h. ``FieldRuntime`` computes P_h = A_h f_h once per frame and
+then costs nnz(w(X)) x width per point for that part (our note, not in the paper).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+from torch import nn
+
+from ..errors import ConfigError
+from .features import Normalisation, relative_frames, relative_frames_grad
+
+FRAME = 1  # subspace handle kind with 12 dofs (point handles: 3); see subspace/base.py
+
+
+@dataclass
+class FieldConfig:
+    """Network settings; saved inside the checkpoint so loading needs nothing else."""
+
+    n_handles: int = 1
+    widths: tuple[int, ...] = (64, 64)  # hidden layer widths (Sec. 4.1: 2 layers)
+    activation: str = "tanh"
+    sparse: bool = True  # Eq. 4 (W(X) = diag(U(X))); False: dense ablation, Eq. 3
+
+    def __post_init__(self) -> None:
+        self.widths = tuple(int(w) for w in self.widths)
+        if self.activation != "tanh":
+            raise ConfigError(f"FieldConfig.activation: expected 'tanh', found {self.activation!r}")
+        if not self.widths or min(self.widths) < 1 or self.n_handles < 1:
+            raise ConfigError(f"FieldConfig: need >= 1 hidden layer of width >= 1 and >= 1 "
+                              f"handle, found widths={self.widths}, n_handles={self.n_handles}")
+
+
+class ContactField(nn.Module):
+    """Training-time module. forward(z (B,3) collider frame [m], rel (H,12) or (B,H,12)
+    raw relative frames, W (B,H) dense point weights) -> r (B,3) collider frame [m]."""
+
+    def __init__(self, config: FieldConfig, norm: Normalisation | None = None):
+        super().__init__()
+        self.config = config
+        H, w0 = config.n_handles, config.widths[0]
+        self.z_layer = nn.Linear(3, w0)
+        # handle blocks A_h (H, 12, w0): a point's first-layer handle input is
+        # sum_h w_h(X) f_h A_h; one handle at a time carries the weight when sparse
+        fan = 12.0 if config.sparse else 12.0 * H
+        self.handle_weight = nn.Parameter(
+            torch.empty(H, 12, w0).uniform_(-1.0 / math.sqrt(fan), 1.0 / math.sqrt(fan)))
+        self.hidden = nn.ModuleList(
+            nn.Linear(a, b) for a, b in zip(config.widths[:-1], config.widths[1:]))
+        self.out = nn.Linear(config.widths[-1], 3)
+        norm = norm or Normalisation(np.zeros(3), np.ones(3), np.zeros((H, 12)),
+                                     np.ones((H, 12)), np.ones(3))
+        self.set_normalisation(norm)
+
+    def set_normalisation(self, norm: Normalisation) -> None:
+        H = self.config.n_handles
+        if norm.rel_mean.shape != (H, 12):
+            raise ConfigError(f"normalisation for {norm.rel_mean.shape[0]} handles, "
+                              f"network has {H}")
+        for k in ("z_mean", "z_std", "rel_mean", "rel_std", "r_std"):
+            t = torch.as_tensor(np.asarray(getattr(norm, k)), dtype=torch.float32)
+            if hasattr(self, k):
+                getattr(self, k).copy_(t)
+            else:
+                self.register_buffer(k, t)
+
+    def normalisation(self) -> Normalisation:
+        return Normalisation(*(getattr(self, k).detach().cpu().double().numpy() for k in
+                               ("z_mean", "z_std", "rel_mean", "rel_std", "r_std")))
+
+    def normalise_rel(self, rel: torch.Tensor) -> torch.Tensor:
+        return (rel - self.rel_mean) / self.rel_std
+
+    def forward_normalised(self, zn: torch.Tensor, fn: torch.Tensor,
+                           W: torch.Tensor | None) -> torch.Tensor:
+        """The plain (dense-input) network: zn (B,3), fn (B,H,12) or (H,12) normalised,
+        W (B,H) -> normalised output (B,3). Input [zn, w_h fn_h for all h] (Eq. 4)."""
+        H, w0 = self.config.n_handles, self.config.widths[0]
+        if fn.dim() == 2:
+            fn = fn.expand(zn.shape[0], H, 12)
+        feat = fn * W[:, :, None] if self.config.sparse else fn
+        a = self.z_layer(zn) + feat.reshape(-1, 12 * H) @ self.handle_weight.reshape(12 * H, w0)
+        h = torch.tanh(a)
+        for lin in self.hidden:
+            h = torch.tanh(lin(h))
+        return self.out(h)
+
+    def forward(self, z: torch.Tensor, rel: torch.Tensor, W: torch.Tensor | None) -> torch.Tensor:
+        zn = (z - self.z_mean) / self.z_std
+        return self.forward_normalised(zn, self.normalise_rel(rel), W) * self.r_std
+
+
+def _dof_layout(kinds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(D,) handle of each dof and (D,) its slot in the 12-vector [A row-major | t]."""
+    kinds = np.asarray(kinds)
+    sizes = np.where(kinds == FRAME, 12, 3)
+    dof_h = np.repeat(np.arange(len(kinds)), sizes)
+    slot_frame, slot_point = np.arange(12), np.arange(9, 12)
+    dof_l = np.concatenate([slot_frame if k == FRAME else slot_point for k in kinds])
+    return dof_h, dof_l
+
+
+@dataclass
+class _Cache:
+    W: object = None  # (k, H) csr / dense point weights of the last evaluate
+    h: list = field(default_factory=list)  # tanh activations per hidden layer, (k, w_l)
+
+
+class FieldRuntime:
+    """Inference object for one collider's field: numpy, no autograd, one thread.
+
+    rt.prepare(F (H,3,4) world handle frames, R (3,3), t (3,))    once per frame
+    r, drdz = rt.evaluate(z (k,3) collider frame, W (k,H) csr rows, grad=True)
+        r (k,3) collider-frame displacement [m] (u = r @ R.T in world),
+        drdz (k,3,3) dr/dz (analytic through the tanh layers)
+    g = rt.grad_q(v (k,3), B (3k,D) csr, subspace)   d(sum v.r)/dq incl. the handle features
+    J = rt.jacobian_q(B, subspace)                   (k,3,D) dr/dq (z part + feature part)
+    gz, gF = rt.vjp(v)                               d(sum v.r)/dz (k,3), /dF (H,3,4)
+
+    B = d x_s / d q at the evaluated points (``subspace.basis_at(W, X)`` rows x0 y0 z0 ...).
+    grad_q / jacobian_q / vjp use the activations cached by the last ``evaluate``.
+    """
+
+    def __init__(self, model: ContactField, dtype=np.float32, meta: dict | None = None):
+        torch.set_num_threads(1)
+        meta = meta or {}
+        self.config: FieldConfig = model.config
+        self.meta = meta
+        self.scene_name = meta.get("scene")
+        self.scene_variant = meta.get("variant")
+        self.scene_digest = meta.get("scene_digest")
+        self.collider_name = meta.get("collider")
+        self.reach = meta.get("reach")  # |z| beyond which training targets were ~0 [m]
+        self.dtype = dtype
+        nrm = model.normalisation()
+        g = {k: v.detach().cpu().double().numpy() for k, v in model.state_dict().items()}
+        Wz, b1 = g["z_layer.weight"], g["z_layer.bias"]
+        # fold the input / output normalisation into the first and last layers
+        self._Wz = (Wz / nrm.z_std).T.astype(dtype)  # (3, w0) acts on raw z
+        self._b1 = (b1 - (Wz / nrm.z_std) @ nrm.z_mean).astype(dtype)
+        self._A = g["handle_weight"]  # (H, 12, w0), on normalised features
+        self._rel_mean, self._rel_std = nrm.rel_mean, nrm.rel_std
+        self._hidden = [(g[f"hidden.{i}.weight"].T.astype(dtype), g[f"hidden.{i}.bias"].astype(dtype))
+                        for i in range(len(model.hidden))]
+        self._Wo = (g["out.weight"].T * nrm.r_std).astype(dtype)  # (w_last, 3)
+        self._bo = (g["out.bias"] * nrm.r_std).astype(dtype)
+        self._P = None
+        self._cache = _Cache()
+        self._layout = {}
+
+    @property
+    def n_handles(self) -> int:
+        return self.config.n_handles
+
+    # ---- per frame ---------------------------------------------------------------------
+    def prepare(self, F: np.ndarray, R: np.ndarray, t: np.ndarray) -> None:
+        """Per-frame handle projections P_h = A_h f_h (H, w0); f_h normalised T_c^-1 F_h."""
+        R = np.asarray(R, np.float64)
+        t = np.asarray(t, np.float64)
+        fn = (relative_frames(F, R, t) - self._rel_mean) / self._rel_std
+        P = np.einsum("hf,hfw->hw", fn, self._A)
+        if not self.config.sparse:  # dense ablation: the same sum for every point
+            P = P.sum(axis=0, keepdims=True)
+        self._P = P.astype(self.dtype)
+        self._R, self._t = R, t
+
+    # ---- per point ---------------------------------------------------------------------
+    def evaluate(self, z: np.ndarray, W, grad: bool = False):
+        """r (k,3) collider frame [m] and, if grad, drdz (k,3,3) (else None)."""
+        if self._P is None:
+            raise RuntimeError("FieldRuntime.evaluate before prepare()")
+        z = np.asarray(z, self.dtype)
+        a = z @ self._Wz + self._b1
+        if self.config.sparse:
+            if W.dtype != self.dtype:  # pass W in the runtime's dtype to skip this cast
+                W = W.astype(self.dtype)
+            a += W @ self._P  # sum_h w_h(X) A_h f_h: nnz(w(X)) x width per point
+        else:
+            a += self._P
+        h = np.tanh(a, out=a)
+        hs = [h]
+        for Wl, bl in self._hidden:
+            h = np.tanh(h @ Wl + bl)
+            hs.append(h)
+        r = h @ self._Wo + self._bo
+        self._cache = _Cache(W, hs)
+        if not grad:
+            return r, None
+        return r, self._drdz(self._back_to_first())
+
+    def _drdz(self, J1: np.ndarray) -> np.ndarray:
+        """(k,3,3) dr/dz from J1 (3,k,w0) = dr/da1 (one GEMM, no einsum)."""
+        c, k, w = J1.shape
+        return (J1.reshape(c * k, w) @ self._Wz.T).reshape(c, k, 3).transpose(1, 0, 2)
+
+    def _back_to_first(self) -> np.ndarray:
+        """(3, k, w0): d r_c / d a1 for each output c (reverse mode, one GEMM per layer,
+        elementwise products in place: these (3, k, w) arrays are memory bound)."""
+        hs = self._cache.h
+        d = 1.0 - hs[-1] * hs[-1]
+        g = np.multiply(self._Wo.T[:, None, :], d[None])  # (3, k, w_last)
+        for (Wl, _), hp in zip(reversed(self._hidden), reversed(hs[:-1])):
+            c, k, w = g.shape
+            g = (g.reshape(c * k, w) @ Wl.T).reshape(c, k, -1)
+            d = np.multiply(hp, hp, out=d if d.shape == hp.shape else None)
+            np.subtract(1.0, d, out=d)
+            g *= d[None]
+        return g
+
+    def vjp(self, v: np.ndarray):
+        """For an adjoint v (k,3) of r: d(sum v.r)/dz (k,3) and d(sum v.r)/dF (H,3,4)."""
+        hs = self._cache.h
+        g = (np.asarray(v, self.dtype) @ self._Wo.T) * (1.0 - hs[-1] ** 2)
+        for (Wl, _), hp in zip(reversed(self._hidden), reversed(hs[:-1])):
+            g = (g @ Wl.T) * (1.0 - hp ** 2)
+        gz = g @ self._Wz.T
+        if self.config.sparse:
+            gP = np.asarray(self._cache.W.T @ g)  # (H, w0)
+        else:
+            gP = np.broadcast_to(g.sum(axis=0), (self.n_handles, g.shape[1]))
+        gfn = np.einsum("hfw,hw->hf", self._A, gP)
+        gF = relative_frames_grad(gfn / self._rel_std, self._R)
+        return gz, gF
+
+    def grad_q(self, v: np.ndarray, B: sp.spmatrix, subspace) -> np.ndarray:
+        """(D,) d(sum_i v_i . r_i)/dq: through z = R^T (B q + o - t) and through the
+        relative handle frames (a LinearSubspace's q holds the frame entries directly)."""
+        gz, gF = self.vjp(v)
+        return B.T @ (gz @ self._R.T).ravel() + subspace.state_from_frames(gF)
+
+    def jacobian_q(self, B: sp.spmatrix, subspace) -> np.ndarray:
+        """(k,3,D) dr/dq at the points of the last evaluate (collider frame)."""
+        kinds = np.asarray(subspace.kinds)
+        key = kinds.tobytes()
+        if key not in self._layout:
+            self._layout[key] = _dof_layout(kinds)
+        dof_h, dof_l = self._layout[key]
+        J1 = self._back_to_first()  # (3, k, w0)
+        k = J1.shape[1]
+        drdz = self._drdz(J1)
+        Bd = np.asarray(B.todense()).reshape(k, 3, -1)
+        Jz = np.einsum("kcj,kjd->kcd", drdz @ self._R.T, Bd)
+        # d P_h / d(q of handle h): rel = [R^T A | R^T (t_h - t)], f = (rel - m)/s
+        K = self._A / self._rel_std[:, :, None]  # (H, 12, w0)
+        R = self._R
+        dA = np.einsum("ai,hibw->habw", R, K[:, :9].reshape(-1, 3, 3, K.shape[2]))
+        dt = np.einsum("ai,hiw->haw", R, K[:, 9:])
+        full = np.concatenate([dA.reshape(len(K), 9, -1), dt], axis=1)  # (H, 12, w0)
+        Kq = full[dof_h, dof_l]  # (D, w0)
+        JF = (J1 @ Kq.T).transpose(1, 0, 2)  # (k, 3, D)
+        if self.config.sparse:
+            W = self._cache.W
+            Wd = W.toarray() if sp.issparse(W) else np.asarray(W)
+            JF *= Wd[:, dof_h][:, None, :]
+        return Jz + JF
+
+    # ---- convenience -------------------------------------------------------------------
+    def displacement(self, x_s: np.ndarray, W, F: np.ndarray, R: np.ndarray,
+                     t: np.ndarray) -> np.ndarray:
+        """(k,3) world displacement u = R r(R^T (x_s - t)) for world points x_s (k,3)."""
+        self.prepare(F, R, t)
+        r, _ = self.evaluate((x_s - t) @ R, W)
+        return r @ np.asarray(R).T

@@ -1,0 +1,280 @@
+"""Training the contact field (paper Section 4.1).
+
+Loss = L2 of the displacement error over volume nodes
+     + edge_weight x L2 of the error in displacement differences over surface edges,
+both in the normalised output units (r / r_std), returned as named terms and logged
+separately. Adam on minibatches of (sample, node) points and (sample, edge) pairs;
+validation held out by object configuration (``config_index``; by contact location when
+there is only one configuration); early stopping on the validation loss; seeded.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..errors import DataError
+from .features import Normalisation, relative_frames
+from .model import ContactField, FieldConfig
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 300
+    batch_size: int = 4096  # points per step (nodes + 2 x edges)
+    lr: float = 3e-3
+    lr_final: float = 1e-4  # cosine decay to this over the epochs
+    edge_weight: float = 1.0  # weight of the surface-edge difference term (Sec. 4.1)
+    edge_fraction: float = 0.25  # share of each batch spent on edge pairs
+    near_threshold: float = 0.01  # |r| > this x the sample's max |r|: "near contact"
+    far_fraction: float = 0.1  # share of far (target ~ 0) nodes / edges kept per sample
+    val_fraction: float = 0.2  # share of configurations held out
+    patience: int = 30  # epochs without validation improvement before stopping
+    max_steps_per_epoch: int = 0  # 0: a full pass over the training points
+    min_steps_per_epoch: int = 20  # small data sets: several passes per "epoch"
+    seed: int = 0
+    device: str = "auto"  # auto: cuda if available, else cpu
+    progress: bool = True
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def surface_edges(faces: np.ndarray) -> np.ndarray:
+    """(e, 2) unique undirected edges of the boundary triangles (node indices)."""
+    pairs = np.asarray(faces)[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2)
+    return np.unique(np.sort(pairs, axis=1), axis=0)
+
+
+@dataclass
+class Points:
+    """Flat training points. sid (P,) sample row, node (P,) node index, z (P,3) collider
+    frame [m], r (P,3) target collider frame [m]; for edges the same per endpoint a / b."""
+
+    sid: np.ndarray
+    node: np.ndarray
+    z: np.ndarray
+    r: np.ndarray
+
+
+@dataclass
+class FieldData:
+    """Everything the loss needs, built once from the samples (object = world frame).
+
+    rel (S,H,12) relative handle frames per sample; W (n,H) dense point weights;
+    nodes / edges_a / edges_b: Points; groups (S,) validation group per sample.
+    """
+
+    rel: np.ndarray
+    W: np.ndarray
+    nodes: Points
+    edges_a: Points
+    edges_b: Points
+    groups: np.ndarray
+    reach: float
+    n_samples: int = 0
+
+
+def build_data(samples, mesh, subspace, cfg: TrainConfig) -> FieldData:
+    """Targets and inputs for every sample; far-from-contact points subsampled (kept in part
+    so the field learns zero there)."""
+    rng = np.random.default_rng(cfg.seed)
+    edges = surface_edges(mesh.faces)
+    n = mesh.n_nodes
+    rels, groups, cfgs, locs = [], [], [], []
+    nd, ea, eb = [], [], []
+    reach_r, reach_z = [], []
+    for s, smp in enumerate(samples):
+        r = np.asarray(smp["r"], np.float64)
+        if r.shape != (n, 3):
+            raise DataError(f"sample {int(smp.get('index', s))}: r is {r.shape}, mesh has {n} nodes")
+        q, R, t = smp["q"], np.asarray(smp["R"], np.float64), np.asarray(smp["t"], np.float64)
+        z = (subspace.deform(q) - t) @ R  # Eq. 2
+        rels.append(relative_frames(subspace.frames(q), R, t))  # Eq. 3
+        cfgs.append(int(smp["config_index"]))
+        locs.append(int(smp["contact_node"]))
+        mag = np.linalg.norm(r, axis=1)
+        near = mag > cfg.near_threshold * max(mag.max(), 1e-12)
+        keep = near | (rng.random(n) < cfg.far_fraction)
+        idx = np.flatnonzero(keep)
+        nd.append((np.full(len(idx), s), idx, z[idx], r[idx]))
+        enear = near[edges[:, 0]] | near[edges[:, 1]]
+        ek = edges[enear | (rng.random(len(edges)) < cfg.far_fraction)]
+        ea.append((np.full(len(ek), s), ek[:, 0], z[ek[:, 0]], r[ek[:, 0]]))
+        eb.append((np.full(len(ek), s), ek[:, 1], z[ek[:, 1]], r[ek[:, 1]]))
+        if near.any():
+            reach_z.append(np.linalg.norm(z[near], axis=1).max())
+    if not rels:
+        raise DataError("no training samples")
+
+    def cat(parts):
+        return Points(*(np.concatenate([p[i] for p in parts]) for i in range(4)))
+
+    cfgs, locs = np.array(cfgs), np.array(locs)
+    groups = cfgs if len(np.unique(cfgs)) > 1 else locs
+    W = subspace.weights.toarray()
+    return FieldData(np.stack(rels), W, cat(nd), cat(ea), cat(eb), groups,
+                     float(max(reach_z) if reach_z else 0.0), len(rels))
+
+
+def split_groups(groups: np.ndarray, fraction: float, seed: int) -> np.ndarray:
+    """(S,) bool validation mask: whole groups held out (none if there is only one group)."""
+    ug = np.unique(groups)
+    if len(ug) < 2 or fraction <= 0:
+        return np.zeros(len(groups), bool)
+    k = min(len(ug) - 1, max(1, int(round(fraction * len(ug)))))
+    held = np.random.default_rng(seed).choice(ug, k, replace=False)
+    return np.isin(groups, held)
+
+
+class _Tensors:
+    """Device tensors of one split: normalised inputs, targets in normalised units."""
+
+    def __init__(self, data: FieldData, mask_s: np.ndarray, norm: Normalisation, dev):
+        f32 = dict(dtype=torch.float32, device=dev)
+        self.fn = torch.as_tensor((data.rel - norm.rel_mean) / norm.rel_std, **f32)
+        self.W = torch.as_tensor(data.W, **f32)
+
+        def pts(p: Points):
+            m = mask_s[p.sid]
+            return (torch.as_tensor(p.sid[m], dtype=torch.long, device=dev),
+                    torch.as_tensor(p.node[m], dtype=torch.long, device=dev),
+                    torch.as_tensor((p.z[m] - norm.z_mean) / norm.z_std, **f32),
+                    torch.as_tensor(p.r[m] / norm.r_std, **f32))
+
+        self.nodes = pts(data.nodes)
+        self.ea, self.eb = pts(data.edges_a), pts(data.edges_b)
+        self.n_nodes = len(self.nodes[0])
+        self.n_edges = len(self.ea[0])
+
+
+def _predict(model: ContactField, T: _Tensors, p, sel) -> torch.Tensor:
+    sid, node, zn, _ = p
+    return model.forward_normalised(zn[sel], T.fn[sid[sel]], T.W[node[sel]])
+
+
+def loss_terms(model: ContactField, T: _Tensors, sel_n, sel_e, edge_weight: float) -> dict:
+    """Named loss terms (normalised units): node_l2, edge_l2, total."""
+    en = _predict(model, T, T.nodes, sel_n) - T.nodes[3][sel_n]
+    node_l2 = (en ** 2).sum(1).mean()
+    if sel_e is not None and len(sel_e):
+        da = _predict(model, T, T.ea, sel_e) - _predict(model, T, T.eb, sel_e)
+        edge_l2 = ((da - (T.ea[3][sel_e] - T.eb[3][sel_e])) ** 2).sum(1).mean()
+    else:
+        edge_l2 = torch.zeros((), device=en.device)
+    return {"node_l2": node_l2, "edge_l2": edge_l2, "total": node_l2 + edge_weight * edge_l2}
+
+
+@torch.no_grad()
+def evaluate_split(model: ContactField, T: _Tensors, edge_weight: float, chunk: int = 65536) -> dict:
+    """Loss terms over a whole split plus the relative L2 error ||r - r_gt|| / ||r_gt|| of
+    the node points (in metres: the same in normalised units per axis scale aside)."""
+    out = {"node_l2": 0.0, "edge_l2": 0.0}
+    se = sr = 0.0
+    dev = T.nodes[0].device
+    for a in range(0, T.n_nodes, chunk):
+        sel = torch.arange(a, min(a + chunk, T.n_nodes), device=dev)
+        e = _predict(model, T, T.nodes, sel) - T.nodes[3][sel]
+        out["node_l2"] += float((e ** 2).sum())
+        se += float(((e * model.r_std) ** 2).sum())
+        sr += float(((T.nodes[3][sel] * model.r_std) ** 2).sum())
+    for a in range(0, T.n_edges, chunk):
+        sel = torch.arange(a, min(a + chunk, T.n_edges), device=dev)
+        d = _predict(model, T, T.ea, sel) - _predict(model, T, T.eb, sel)
+        out["edge_l2"] += float(((d - (T.ea[3][sel] - T.eb[3][sel])) ** 2).sum())
+    out["node_l2"] /= max(T.n_nodes, 1)
+    out["edge_l2"] /= max(T.n_edges, 1)
+    out["total"] = out["node_l2"] + edge_weight * out["edge_l2"]
+    out["rel_l2"] = math.sqrt(se / sr) if sr > 0 else float("nan")
+    return out
+
+
+@dataclass
+class TrainResult:
+    model: ContactField
+    normalisation: Normalisation
+    history: list = field(default_factory=list)  # one dict per epoch: train / val terms
+    metrics: dict = field(default_factory=dict)  # best epoch, final val terms, seconds, ...
+
+
+def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainConfig,
+                log=None) -> TrainResult:
+    """Train a contact field on ``samples`` (a SampleSet or any sequence of sample dicts)."""
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    t0 = time.perf_counter()
+    dev = resolve_device(cfg.device)
+    if field_config.n_handles != subspace.n_handles:
+        field_config = dataclasses.replace(field_config, n_handles=subspace.n_handles)
+    data = build_data(samples, mesh, subspace, cfg)
+    val_s = split_groups(data.groups, cfg.val_fraction, cfg.seed)
+    tr_s = ~val_s
+    trn = data.nodes.sid
+    norm = Normalisation.fit(data.nodes.z[tr_s[trn]], data.rel[tr_s], data.nodes.r[tr_s[trn]])
+    model = ContactField(field_config, norm).to(dev)
+    Ttr = _Tensors(data, tr_s, norm, dev)
+    Tva = _Tensors(data, val_s, norm, dev) if val_s.any() else None
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    be = int(cfg.batch_size * cfg.edge_fraction / 2) if Ttr.n_edges else 0
+    bn = max(1, cfg.batch_size - 2 * be)
+    passes = max(1, math.ceil(cfg.min_steps_per_epoch * bn / max(Ttr.n_nodes, 1)))
+    steps = max(1, math.ceil(passes * Ttr.n_nodes / bn))
+    if cfg.max_steps_per_epoch:
+        steps = min(steps, cfg.max_steps_per_epoch)
+    best, best_state, best_epoch, history = math.inf, None, -1, []
+    bar = range(cfg.epochs)
+    if cfg.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(bar, desc="train", unit="epoch")
+    for epoch in bar:
+        lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * epoch / max(cfg.epochs, 1)))
+        for g in opt.param_groups:
+            g["lr"] = lr
+        model.train()
+        perm_n = torch.as_tensor(np.concatenate([rng.permutation(Ttr.n_nodes) for _ in range(passes)]),
+                                 device=dev)
+        sums = {"node_l2": 0.0, "edge_l2": 0.0, "total": 0.0}
+        for k in range(steps):
+            sel_n = perm_n[k * bn:(k + 1) * bn]
+            sel_e = (torch.as_tensor(rng.integers(0, Ttr.n_edges, be), device=dev)
+                     if be else None)
+            terms = loss_terms(model, Ttr, sel_n, sel_e, cfg.edge_weight)
+            opt.zero_grad(set_to_none=True)
+            terms["total"].backward()
+            opt.step()
+            for key in sums:
+                sums[key] += float(terms[key].detach()) / steps
+        model.eval()
+        rec = {"epoch": epoch, "lr": lr, **{f"train_{k}": v for k, v in sums.items()}}
+        if Tva is not None:
+            rec.update({f"val_{k}": v for k, v in evaluate_split(model, Tva, cfg.edge_weight).items()})
+        score = rec.get("val_total", rec["train_total"])
+        history.append(rec)
+        if score < best:
+            best, best_epoch = score, epoch
+            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        if cfg.progress:
+            bar.set_postfix(node=f"{sums['node_l2']:.3g}", edge=f"{sums['edge_l2']:.3g}",
+                            val=f"{rec.get('val_total', float('nan')):.3g}")
+        if log is not None:
+            log(rec)
+        if epoch - best_epoch >= cfg.patience:
+            break
+    model.load_state_dict(best_state)
+    model.eval()
+    metrics = {"best_epoch": best_epoch, "epochs_run": len(history),
+               "train": evaluate_split(model, Ttr, cfg.edge_weight),
+               "val": evaluate_split(model, Tva, cfg.edge_weight) if Tva is not None else None,
+               "n_samples": data.n_samples, "n_train_samples": int(tr_s.sum()),
+               "n_val_samples": int(val_s.sum()), "n_points": int(Ttr.n_nodes),
+               "n_edges": int(Ttr.n_edges), "reach": data.reach, "device": str(dev),
+               "seconds": time.perf_counter() - t0}
+    return TrainResult(model.cpu(), norm, history, metrics)

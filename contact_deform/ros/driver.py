@@ -1,0 +1,156 @@
+"""contact_deform_driver: scripted collider trajectories and joint motion for each bundled scene.
+
+    ros2 run contact_deform contact_deform_driver --ros-args -p scene:=hand -p colliders:="[cube]"
+
+Each collider presses into the object along a fixed direction with a smooth cosine profile
+(clearance -> max depth -> clearance every ``period`` seconds) while swaying and turning a
+little, so the contact moves across the surface and the collider-space field sees changing
+relative frames; the hand's fingers flex in a slow wave. The scripts are plain functions of
+time (``collider_pose``, ``joint_positions``) so the demo and the tests can write the same
+inputs into a bag without DDS.
+"""
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry import axis_angle_to_matrix, matrix_to_quat
+
+
+@dataclass(frozen=True)
+class Press:
+    """A collider pressing along ``direction`` (unit, into the object)."""
+
+    contact: tuple[float, float, float]  # collider origin at first touch, world [m]
+    direction: tuple[float, float, float]
+    clearance: float     # start this far before touch [m]
+    depth: float         # deepest penetration asked for [m]
+    period: float        # one press cycle [s]
+    sway: float = 0.004  # lateral sway amplitude [m]
+    turn: float = 0.3    # yaw amplitude about the press axis [rad]
+    axis_tilt: tuple[float, float, float] = (0.0, 0.0, 0.0)  # rest orientation (axis-angle)
+    phase: float = 0.0   # [s]
+
+
+# Contact points from the scene geometry (config/scenes.yaml): the hand's palm faces -z
+# (surface z = -0.0125), the jelly's top is z = 0.06, the duck's back / side.
+SCRIPTS: dict[str, dict[str, Press]] = {
+    "hand": {"cube": Press((0.0, 0.045, -0.0325), (0, 0, 1), 0.012, 0.010, 4.0),
+             "sphere": Press((0.0, 0.09, -0.0425), (0, 0, 1), 0.012, 0.010, 5.0, phase=2.0)},
+    "jelly": {"sphere": Press((0.0, 0.0, 0.08), (0, 0, -1), 0.01, 0.016, 4.0),
+              "star": Press((0.02, 0.0, 0.075), (0, 0, -1), 0.01, 0.010, 4.0, phase=2.0)},
+    "duck": {"sphere": Press((-0.01, 0.0, 0.0444), (0, 0, -1), 0.01, 0.010, 4.0),
+             "fingertip": Press((0.0, -0.064, 0.0), (0, 1, 0), 0.01, 0.008, 5.0,
+                                axis_tilt=(np.pi / 2, 0.0, 0.0), phase=2.5)},
+}
+FINGER_WAVE = 0.35  # [rad] flexion amplitude of the hand's finger joints
+
+
+def _perp(d: np.ndarray) -> np.ndarray:
+    a = np.array([1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    p = np.cross(d, a)
+    return p / np.linalg.norm(p)
+
+
+def collider_pose(scene: str, name: str, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """(position (3,), quaternion xyzw (4,)) of collider ``name`` at time t [s], world."""
+    try:
+        s = SCRIPTS[scene][name]
+    except KeyError:
+        raise KeyError(f"no driver script for collider {name!r} of scene {scene!r}; scripts: "
+                       f"{ {k: sorted(v) for k, v in SCRIPTS.items()} }") from None
+    d = np.asarray(s.direction, float)
+    d /= np.linalg.norm(d)
+    w = 2 * np.pi * (t + s.phase) / s.period
+    travel = -s.clearance + (s.clearance + s.depth) * 0.5 * (1 - np.cos(w))
+    pos = np.asarray(s.contact, float) + d * travel + _perp(d) * s.sway * np.sin(0.5 * w)
+    R = axis_angle_to_matrix(d * s.turn * np.sin(0.37 * w)) @ axis_angle_to_matrix(s.axis_tilt)
+    return pos, matrix_to_quat(R)
+
+
+def joint_positions(names: list[str], t: float) -> np.ndarray:
+    """(j,) joint angles [rad]: flexion joints in a slow wave, the others at zero."""
+    out = np.zeros(len(names))
+    for i, n in enumerate(names):
+        if n.endswith("_flex") and not n.startswith("wrist"):
+            out[i] = FINGER_WAVE * 0.5 * (1 - np.cos(2 * np.pi * t / 3.0 + 0.7 * i))
+    return out
+
+
+def scene_joint_names(scene: str) -> list[str]:
+    """The dof names of a scene's skeleton from config/scenes.yaml (no scene build)."""
+    from ..scenes import load_specs
+
+    spec = load_specs()[scene]
+    return [d["name"] for b in (spec.skeleton or []) for d in b.get("dofs", [])]
+
+
+def main(argv: list[str] | None = None) -> int:
+    import rclpy
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.node import Node
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import JointState
+
+    from .params import NodeConfig
+
+    argv = list(sys.argv if argv is None else argv)
+    rclpy.init(args=argv)
+    node = None
+    try:
+        node = Node("contact_deform_driver")
+        scene = node.declare_parameter("scene", "hand").value
+        colliders = node.declare_parameter("colliders", ["cube"]).value
+        rate = float(node.declare_parameter("rate", 200.0).value)
+        joint_rate = float(node.declare_parameter("joint_rate", 50.0).value)
+        frame_id = node.declare_parameter("frame_id", "world").value
+        duration = float(node.declare_parameter("duration", 0.0).value)
+        jtopic = node.declare_parameter("joint_states_topic", "/joint_states").value
+        ns = node.declare_parameter("output_namespace", "/contact_deform").value
+        topics = NodeConfig(scene=scene, colliders=list(colliders), output_namespace=ns,
+                            frame_id=frame_id).collider_topics()
+        pubs = {n: node.create_publisher(PoseStamped, t, qos_profile_sensor_data)
+                for n, t in topics.items()}
+        joints = scene_joint_names(scene)
+        jpub = node.create_publisher(JointState, jtopic, qos_profile_sensor_data) if joints else None
+        t0 = node.get_clock().now().nanoseconds
+        state = {"k": 0}
+
+        def tick() -> None:
+            now = node.get_clock().now()
+            t = (now.nanoseconds - t0) * 1e-9
+            for n, pub in pubs.items():
+                p, q = collider_pose(scene, n, t)
+                m = PoseStamped()
+                m.header.stamp = now.to_msg()
+                m.header.frame_id = frame_id
+                m.pose.position.x, m.pose.position.y, m.pose.position.z = map(float, p)
+                (m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z,
+                 m.pose.orientation.w) = map(float, q)
+                pub.publish(m)
+            state["k"] += 1
+            if jpub is not None and state["k"] % max(1, int(round(rate / joint_rate))) == 0:
+                js = JointState()
+                js.header.stamp = now.to_msg()
+                js.name = joints
+                js.position = [float(v) for v in joint_positions(joints, t)]
+                jpub.publish(js)
+            if duration and t >= duration:
+                raise SystemExit(0)
+
+        node.create_timer(1.0 / rate, tick)
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException, SystemExit):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

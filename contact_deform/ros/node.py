@@ -1,0 +1,205 @@
+"""contact_deform_node: a thin rclpy adapter over NodeCore (inputs -> Simulator -> outputs).
+
+    ros2 run contact_deform contact_deform_node --ros-args --params-file config/node.yaml
+
+Topics (QoS):
+- in  <collider pose topic> geometry_msgs/PoseStamped: sensor data (best effort, keep last 5,
+  volatile); best-effort and reliable publishers both connect. Raw CDR, parsed in inputs.py.
+- in  joint_states_topic sensor_msgs/JointState (skeleton scenes): sensor data QoS.
+- out <ns>/mesh/points  sensor_msgs/PointCloud2 (x y z float32): reliable, keep last 5.
+- out <ns>/mesh/marker  visualization_msgs/Marker TRIANGLE_LIST: reliable, keep last 5.
+- out <ns>/mesh/topology shape_msgs/Mesh, once: reliable, transient local, depth 1.
+- out <ns>/contacts     visualization_msgs/MarkerArray (colliders, contact points, force).
+- out /diagnostics      diagnostic_msgs/DiagnosticArray.
+Mesh outputs are published as pre-serialised CDR bytes (meshmsg.py). The simulation runs on
+a wall-clock timer at sim_rate with a fixed dt; stamps are simulation time (core.py).
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
+                       qos_profile_sensor_data)
+
+from ..errors import ContactDeformError
+from .core import QOS_RECORD, NodeCore, build_simulator
+from .params import NODE_NAME, NodeConfig, declare_parameters
+from .recorder import Recorder
+
+RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
+                      reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                     reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL)
+SENSOR = qos_profile_sensor_data  # best effort, keep last 5, volatile
+
+
+def _msg_class(type_name: str):
+    import importlib
+
+    pkg, _, name = type_name.split("/")
+    return getattr(importlib.import_module(f"{pkg}.msg"), name)
+
+
+class ContactDeformNode(Node):
+    """Declares the NodeConfig parameters, builds the Simulator (unless ``sim`` is given)."""
+
+    def __init__(self, defaults: NodeConfig | None = None, sim=None, **node_kwargs) -> None:
+        super().__init__(NODE_NAME, **node_kwargs)
+        self.cfg = cfg = declare_parameters(self, defaults)
+        self._set_torch(cfg)
+        log = self._log
+        self.core = NodeCore(sim if sim is not None else build_simulator(cfg, log), cfg, log)
+        self.done = False
+        self.recorder: Recorder | None = None
+        if cfg.record_path:
+            try:
+                self.recorder = Recorder(cfg.record_path, compression=cfg.record_compression,
+                                         max_messages=cfg.record_queue)
+            except (ContactDeformError, OSError) as e:
+                self.get_logger().error(f"recording to {cfg.record_path} disabled: {e}")
+                self.core.extra_status["recording"] = f"failed: {e}"
+        self.pubs = {}
+        for topic, (type_name, kind) in self.core.output_topics().items():
+            self.pubs[topic] = self.create_publisher(
+                _msg_class(type_name), topic, LATCHED if kind == "latched" else RELIABLE)
+            self._record_topic(topic, type_name, kind)
+        self.subs = []
+        for name, ci in self.core.colliders.items():
+            self.subs.append(self.create_subscription(
+                _msg_class("geometry_msgs/msg/PoseStamped"), ci.topic,
+                lambda data, n=name, t=ci.topic: self._on_pose(n, t, data), SENSOR, raw=True))
+            self._record_topic(ci.topic, "geometry_msgs/msg/PoseStamped", "sensor")
+        if self.core.joint_names:
+            t = cfg.joint_states_topic
+            self.subs.append(self.create_subscription(
+                _msg_class("sensor_msgs/msg/JointState"), t, self._on_joints, SENSOR, raw=True))
+            self._record_topic(t, "sensor_msgs/msg/JointState", "sensor")
+        self._publish(cfg.topic("mesh/topology"), self.core.topology(), self._now())
+        self.timer = self.create_timer(1.0 / cfg.sim_rate, self._tick)
+        self.get_logger().info(
+            f"scene {cfg.scene}/{cfg.variant}: {self.core.n_vertices} vertices at "
+            f"{cfg.sim_rate:g} Hz; colliders {cfg.collider_topics()}"
+            + (f"; joints on {cfg.joint_states_topic}" if self.core.joint_names else "")
+            + (f"; recording to {cfg.record_path}" if self.recorder else ""))
+
+    # ---- plumbing ----------------------------------------------------------------------------
+    @staticmethod
+    def _set_torch(cfg: NodeConfig) -> None:
+        try:
+            import torch
+        except ImportError:  # pragma: no cover
+            return
+        torch.set_num_threads(cfg.torch_threads)
+        if cfg.torch_device != "cpu":
+            raise ContactDeformError(f"torch_device: the runtime field runs on 'cpu', found "
+                                     f"{cfg.torch_device!r}")
+
+    def _log(self, level: str, msg: str) -> None:
+        lg = self.get_logger()
+        {"info": lg.info, "warn": lg.warning, "error": lg.error}.get(level, lg.info)(msg)
+
+    def _now(self) -> int:
+        return self.get_clock().now().nanoseconds
+
+    def _record_topic(self, topic: str, type_name: str, kind: str) -> None:
+        if self.recorder is not None:
+            if topic == self.cfg.topic("mesh/marker") and not self.cfg.record_marker:
+                return
+            self.recorder.add_topic(topic, type_name, QOS_RECORD[kind])
+
+    def _record(self, topic: str, data: bytes, now: int) -> None:
+        if self.recorder is not None:
+            if topic == self.cfg.topic("mesh/marker") and not self.cfg.record_marker:
+                return
+            self.recorder.write(topic, data, now)
+
+    def _publish(self, topic: str, data: bytes, now: int) -> None:
+        self.pubs[topic].publish(data)
+        self._record(topic, data, now)
+
+    # ---- callbacks ---------------------------------------------------------------------------
+    def _on_pose(self, name: str, topic: str, data: bytes) -> None:
+        now = self._now()
+        self._record(topic, data, now)
+        self.core.on_pose(name, data, now)
+
+    def _on_joints(self, data: bytes) -> None:
+        now = self._now()
+        self._record(self.cfg.joint_states_topic, data, now)
+        self.core.on_joint_state(data, now)
+
+    def _tick(self) -> None:
+        if self.done:
+            return
+        if self.recorder is not None:
+            self.core.extra_status.update(self.recorder.status())
+        now = self._now()
+        for topic, data in self.core.step(now):
+            self._publish(topic, data, now)
+        if self.recorder is not None and self.recorder.error and \
+                "recording_error_logged" not in self.core.extra_status:
+            self.core.extra_status["recording_error_logged"] = "1"
+            self.get_logger().error(f"recording stopped: {self.recorder.error}; "
+                                    "the simulation goes on")
+        if self.cfg.max_steps and self.core.stats.steps >= self.cfg.max_steps:
+            self.done = True
+
+    def close(self) -> None:
+        """Stop the timer, finish the recording (summary, metadata.yaml). Idempotent."""
+        self.done = True
+        try:
+            self.timer.cancel()
+        except Exception:  # noqa: BLE001 - already destroyed
+            pass
+        if self.recorder is not None:
+            self.recorder.close()
+
+
+HELP = """usage: contact_deform_node [--ros-args --params-file FILE | -p name:=value ...]
+
+The contact_deform simulation node. Parameters (NodeConfig, see config/node.yaml):
+"""
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv if argv is None else argv)
+    user = argv[1:argv.index("--ros-args")] if "--ros-args" in argv else argv[1:]
+    if "-h" in user or "--help" in user:
+        import dataclasses
+
+        print(HELP + "\n".join(f"  {f.name} ({f.type}) default {getattr(NodeConfig(), f.name)!r}"
+                               for f in dataclasses.fields(NodeConfig)))
+        return 0
+    rclpy.init(args=argv)
+    node = None
+    rc = 0
+    try:
+        node = ContactDeformNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while rclpy.ok() and not node.done:
+            executor.spin_once(timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ContactDeformError as e:
+        print(f"contact_deform_node: {type(e).__name__}: {e}", file=sys.stderr)
+        rc = 1
+    finally:
+        if node is not None:
+            node.close()
+            s = node.core.summary()
+            node.get_logger().info(
+                f"stopped after {s['steps']} steps: step {s['step_ms_median']:.2f} ms median, "
+                f"{s['achieved_rate_hz']:.1f} Hz, counters {s['counters']}")
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

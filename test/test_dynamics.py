@@ -1,0 +1,244 @@
+"""Runtime subspace dynamics (contact_deform.dynamics): gradients against finite differences,
+energy behaviour of the integrator, culling tolerance, recovery, skeleton springs, and a
+pressed trajectory against quasi-static full FEM."""
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from contact_deform.colliders import Sphere
+from contact_deform.dynamics.contact import (ColliderStage, RadialField, SurfaceContact,
+                                             taper)
+from contact_deform.dynamics.reduced import ReducedElastic
+from contact_deform.dynamics.simulator import SimConfig, Simulator, StepResult
+from contact_deform.fem.elastic import ElasticModel
+from contact_deform.fem.material import Material
+from contact_deform.geometry import Pose, axis_angle_to_matrix
+from contact_deform.mesh import box_tet_mesh, boundary_surface
+from contact_deform.subspace.base import POINT, LinearSubspace
+
+
+def box_scene(shape=(4, 4, 3), anchored=True, young=2e4):
+    """A 8 x 8 x 6 cm block with 8 corner point handles (trilinear weights: a partition of
+    unity with linear precision); the bottom four anchored."""
+    lo, hi = np.array([-0.04, -0.04, 0.0]), np.array([0.04, 0.04, 0.06])
+    mesh = box_tet_mesh(lo, hi, shape)
+    s = (mesh.nodes - lo) / (hi - lo)
+    corners = np.array([[i, j, k] for k in (0, 1) for j in (0, 1) for i in (0, 1)], float)
+    W = np.prod(np.where(corners[None], s[:, None], 1 - s[:, None]), axis=2)  # (n, 8)
+    sub = LinearSubspace(mesh.nodes, np.full(8, POINT), lo + corners * (hi - lo),
+                         sp.csr_matrix(W), fixed=(corners[:, 2] == 0) & anchored)
+    surf = boundary_surface(mesh)
+    scene = SimpleNamespace(name="box", mesh=mesh, surface=surf,
+                            material=Material(young, 0.4, 1000.0), subspace=sub,
+                            skeleton=None, colliders={"ball": Sphere(0.02), "ball2": Sphere(0.015)},
+                            fixed_nodes=np.zeros(0, np.int64))
+    scene.render_weights = lambda: sp.csr_matrix(surf.embed @ sub.weights)
+    return scene
+
+
+def cfg(**kw):
+    base = dict(cubature_elements=0, gravity=(0.0, 0.0, 0.0), substeps=1, newton_iterations=6,
+                elastic_hessian_every=1, contact_stiffness=2e6, reach=0.03, taper_width=0.008)
+    base.update(kw)
+    return SimConfig(**base)
+
+
+def test_taper_is_c1_and_bounded():
+    d = np.linspace(0.0, 0.05, 2001)
+    s, ds = taper(d, 0.03, 0.01)
+    assert s[0] == 1.0 and s[-1] == 0.0 and np.all((s >= 0) & (s <= 1))
+    num = np.gradient(s, d)
+    assert np.max(np.abs(num - ds)) < 2e-2 * np.max(np.abs(ds))
+
+
+def test_reduced_elastic_gradient_hessian_fd_and_rigid_invariance():
+    sc = box_scene(anchored=False)
+    red = ReducedElastic(sc.mesh, sc.material, sc.subspace)
+    rng = np.random.default_rng(1)
+    q = sc.subspace.rest_state() + 0.004 * rng.standard_normal(sc.subspace.n_dof)
+    E, g, H = red.energy_gradient_hessian(q, project=False)
+    # the reduced energy equals the full FEM energy of x = B q + o
+    full = ElasticModel(sc.mesh, sc.material).energy(sc.subspace.deform(q))
+    assert abs(E - full) <= 1e-10 * abs(full)
+    dq = rng.standard_normal(len(q)) * 1e-7
+    fd = (red.energy(q + dq) - red.energy(q - dq)) / 2
+    assert abs(fd - g @ dq) <= 1e-6 * abs(g @ dq)
+    fdg = (red.energy_gradient(q + dq)[1] - red.energy_gradient(q - dq)[1]) / 2
+    assert np.linalg.norm(fdg - H @ dq) <= 1e-5 * np.linalg.norm(H @ dq)
+    # a rigid motion of every handle costs nothing
+    R = axis_angle_to_matrix([0.3, -0.2, 0.5])
+    F = sc.subspace.frames(sc.subspace.rest_state())
+    F[:, :, 3] = F[:, :, 3] @ R.T + [0.01, 0.02, -0.03]
+    assert abs(red.energy(sc.subspace.state_from_frames(F))) < 1e-12 * full + 1e-14
+
+
+def test_cubature_matches_full_energy_and_forces():
+    sc = box_scene(shape=(6, 6, 4), anchored=False)
+    red, res = ReducedElastic.with_cubature(sc.mesh, sc.material, sc.subspace, 60, seed=0)
+    full = ReducedElastic(sc.mesh, sc.material, sc.subspace)
+    assert len(res.elements) <= 60 and np.all(res.weights > 0)
+    rng = np.random.default_rng(5)
+    q = sc.subspace.rest_state() + 0.003 * rng.standard_normal(sc.subspace.n_dof)
+    Ec, gc = red.energy_gradient(q)
+    Ef, gf = full.energy_gradient(q)
+    assert abs(Ec - Ef) < 0.05 * Ef
+    assert np.linalg.norm(gc - gf) < 0.1 * np.linalg.norm(gf)
+
+
+def _stage_setup(field, depth=0.006):
+    sc = box_scene()
+    sim = Simulator(sc, {"ball": field}, cfg())
+    pose = Pose(axis_angle_to_matrix([0.2, 0.1, 0.4]), [0.005, -0.004, 0.06 + 0.02 - depth])
+    sim.set_collider_pose("ball", pose)
+    sim._prev_poses = dict(sim.poses)
+    rng = np.random.default_rng(3)
+    q = sim.q + 0.001 * rng.standard_normal(len(sim.q))
+    contact = sim._contact_stage(q, sim.poses, True)
+    assert contact is not None
+    return sim, contact, q
+
+
+@pytest.mark.parametrize("kind", ["radial", "network"])
+def test_contact_energy_gradient_through_field_fd(kind):
+    if kind == "radial":
+        fld = RadialField(amp=0.08, sigma=0.03, gain=0.5)
+    else:
+        torch = pytest.importorskip("torch")
+        from contact_deform.field.model import ContactField, FieldConfig, FieldRuntime
+
+        torch.manual_seed(0)
+        net = ContactField(FieldConfig(n_handles=8, widths=(16, 16)))
+        with torch.no_grad():
+            net.out.weight.mul_(0.02)  # displacements of a few mm
+            net.out.bias.zero_()
+        fld = FieldRuntime(net, dtype=np.float64)
+    sim, contact, q = _stage_setup(fld)
+    E, g, H = contact.energy(q, grad=True)
+    assert E > 0 and contact.n_field_points > 0
+    rng = np.random.default_rng(7)
+    for _ in range(3):  # central differences, step 1e-5 m (the network may run in float32)
+        dq = rng.standard_normal(len(q)) * 1e-5
+        fd = (contact.energy(q + dq) - contact.energy(q - dq)) / 2
+        assert abs(fd - g @ dq) <= 1e-4 * abs(fd)
+    # the Gauss-Newton Hessian is symmetric positive semi-definite
+    assert np.allclose(H, H.T, atol=1e-9 * np.abs(H).max())
+    assert np.linalg.eigvalsh(H).min() > -1e-8 * np.abs(H).max()
+
+
+def test_energy_bounded_without_damping_and_contact():
+    """Backward Euler is dissipative for these energies: E_kin + E_el never grows.
+    With a small step the dissipation is small too (a near-conserving check)."""
+    sc = box_scene(young=1e4)
+    for dt, n, max_loss in ((1 / 90, 600, 1.0), (2e-4, 100, 0.12)):
+        sim = Simulator(sc, None, cfg(dt=dt, damping_mass=0.0, damping_stiffness=0.0,
+                                      newton_iterations=10, newton_tolerance=1e-14))
+        v = np.zeros(len(sim.q))
+        v[sim.free] = 0.05 * np.random.default_rng(0).standard_normal(int(sim.free.sum()))
+        sim.v = v
+        E = []
+        for _ in range(n):
+            r = sim.step()
+            assert r.ok
+            E.append(sim.kinetic_energy() + sim.elastic_energy())
+        E = np.asarray(E)
+        assert np.max(np.diff(E)) <= 1e-7 * E[0]  # no growth, step by step (to round-off)
+        print(f"dt={dt:.2g}: energy {E[0]:.3e} -> {E[-1]:.3e} J over {n} steps")
+        assert 1 - E[-1] / E[0] <= max_loss
+
+
+def test_culling_changes_result_less_than_tolerance():
+    """Skipped colliders and points change the surface by < 0.05 mm where the field has
+    decayed to < 1e-6 m at the reach (here: RadialField, sigma 8 mm, reach 40 mm)."""
+    sc = box_scene()
+    fld = RadialField(amp=0.15, sigma=0.008)
+    out = {}
+    for culling in (True, False):
+        sim = Simulator(sc, {"ball": fld, "ball2": RadialField(0.15, 0.008)},
+                        cfg(culling=culling, reach=0.04, taper_width=0.01))
+        sim.set_collider_pose("ball2", Pose(np.eye(3), [0.5, 0.0, 0.03]))  # far away
+        traj = []
+        for i in range(30):
+            sim.set_collider_pose("ball", Pose(np.eye(3), [0.0, 0.0, 0.08 - 0.008 * min(i, 10) / 10]))
+            r = sim.step()
+            traj.append(r.vertices)
+        out[culling] = (np.asarray(traj), r)
+    diff = np.abs(out[True][0] - out[False][0]).max()
+    assert diff < 5e-5
+    assert out[True][1].field_points < out[False][1].field_points
+    assert out[True][1].contacts["ball"].active
+
+
+def test_two_collider_pinch_forces_oppose():
+    sc = box_scene(shape=(6, 6, 4), anchored=False)
+    sim = Simulator(sc, {"ball": RadialField(0.05, 0.02), "ball2": RadialField(0.05, 0.015)},
+                    cfg(tether_frequency=5.0))
+    for i in range(40):
+        d = 0.006 * min(i, 20) / 20
+        sim.set_collider_pose("ball", Pose(np.eye(3), [-0.04 - 0.02 + d, 0.0, 0.03]))
+        sim.set_collider_pose("ball2", Pose(np.eye(3), [0.04 + 0.015 - d, 0.0, 0.03]))
+        r = sim.step()
+        assert r.ok
+    fa, fb = r.contacts["ball"].force, r.contacts["ball2"].force
+    assert r.contacts["ball"].active and r.contacts["ball2"].active
+    assert fa[0] > 0 and fb[0] < 0  # each pushes the block away from itself
+    assert abs(fa[0] + fb[0]) < 0.35 * abs(fa[0])  # nearly balanced pinch
+    assert np.all(np.isfinite(r.vertices))
+
+
+class _NanField(RadialField):
+    def evaluate(self, z, W, grad=False):
+        r, d = super().evaluate(z, W, grad)
+        return r * np.nan, (None if d is None else d * np.nan)
+
+
+def test_failed_step_falls_back_and_is_counted():
+    sc = box_scene()
+    sim = Simulator(sc, {"ball": _NanField(0.05, 0.02)}, cfg())
+    sim.set_collider_pose("ball", Pose(np.eye(3), [0.0, 0.0, 0.075]))
+    r = sim.step()
+    assert isinstance(r, StepResult)
+    assert r.ok and r.fallback and np.all(np.isfinite(r.vertices))
+    assert sim.stats["fallback"] == 1 and r.contacts["ball"].active
+
+
+def test_rigid_fall_under_gravity_matches_free_fall():
+    """An unanchored block with no contact falls like a point mass: the mean z after n
+    backward-Euler steps equals -g sum_k k h^2 (the discrete solution)."""
+    sc = box_scene(anchored=False)
+    h, n = 0.01, 20
+    sim = Simulator(sc, None, cfg(dt=h, gravity=(0.0, 0.0, -9.81), damping_mass=0.0,
+                                  damping_stiffness=0.0))
+    for _ in range(n):
+        sim.step()
+    dz = (sim.vertices - sim.rest_vertices)[:, 2].mean()
+    expect = -9.81 * h * h * n * (n + 1) / 2
+    assert abs(dz - expect) < 1e-6 + 1e-3 * abs(expect)
+
+
+def test_pressed_trajectory_against_quasistatic_full_fem():
+    """A slowly pressed sphere (heavily damped, quasi-static) against the full FEM at the
+    same depth and penalty: the subspace-only result, the reference error of the method."""
+    solver = pytest.importorskip("contact_deform.fem.solver")
+    sc = box_scene(shape=(4, 4, 3), young=2e4)
+    k = 3e6
+    sim = Simulator(sc, None, cfg(contact_stiffness=k, damping_mass=40.0, dt=0.02))
+    errs, forces = [], []
+    for depth in (0.003, 0.006):
+        pose = Pose(np.eye(3), [0.0, 0.0, 0.06 + 0.02 - depth])
+        for _ in range(60):
+            sim.set_collider_pose("ball", pose)
+            r = sim.step()
+        fem = solver.solve_full(sc.mesh, sc.material, sc.colliders["ball"], pose,
+                                fixed_nodes=np.flatnonzero(sc.mesh.nodes[:, 2] < 1e-9),
+                                settings=solver.SolverSettings(penalty=k, load_steps=2))
+        xs = sc.surface.embed @ fem.x
+        u_fem = xs - sim.rest_vertices
+        u_sim = r.vertices - sim.rest_vertices
+        errs.append(np.linalg.norm(u_sim - u_fem) / np.linalg.norm(u_fem))
+        forces.append((r.contacts["ball"].force[2], fem.force[2]))
+    print("pressed trajectory vs full FEM: rel. surface error", errs, "force z (sim, fem)", forces)
+    for (fs, ff), e in zip(forces, errs):
+        assert fs < 0 and ff < 0 and 0.3 < fs / ff < 3.0  # pushed down, like the FEM
+        assert e < 2.0  # subspace only: the coarse 8-handle block cannot dent (reported)

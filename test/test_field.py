@@ -1,0 +1,243 @@
+"""The contact field: features, folded fast path, gradients, checkpoints, sample files."""
+import json
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import torch
+
+from contact_deform.errors import CheckpointError, DataError
+from contact_deform.field.checkpoint import load_field, load_model, save_checkpoint
+from contact_deform.field.data import SampleSet, append_failed, write_meta, write_sample
+from contact_deform.field.features import Normalisation, relative_frames, relative_frames_grad
+from contact_deform.field.model import ContactField, FieldConfig, FieldRuntime
+from contact_deform.geometry import axis_angle_to_matrix
+from contact_deform.mesh import box_tet_mesh
+from contact_deform.subspace.base import LinearSubspace
+
+torch.set_num_threads(1)
+
+
+def toy_subspace(kinds=(0, 1, 0, 1, 0), shape=(4, 2, 2), keep=3, seed=0):
+    """A box mesh with a few point / frame handles and normalised Gaussian weights, top-k sparse."""
+    rng = np.random.default_rng(seed)
+    mesh = box_tet_mesh([0, 0, 0], [0.2, 0.1, 0.1], shape)
+    X = mesh.nodes
+    c = X[rng.choice(len(X), len(kinds), replace=False)]
+    w = np.exp(-((X[:, None] - c[None]) ** 2).sum(-1) / 0.005)
+    w[w < np.sort(w, 1)[:, -keep][:, None]] = 0
+    w /= w.sum(1, keepdims=True)
+    return mesh, LinearSubspace(X, np.array(kinds), c, sp.csr_matrix(w))
+
+
+def random_field(H, sparse, widths=(16, 12), seed=0):
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    nrm = Normalisation(rng.normal(size=3) * 0.1, rng.uniform(0.05, 0.2, 3),
+                        rng.normal(size=(H, 12)), rng.uniform(0.5, 2, (H, 12)),
+                        np.array([0.01, 0.02, 0.03]))
+    m = ContactField(FieldConfig(H, widths, sparse=sparse), nrm)
+    with torch.no_grad():  # larger weights: a strongly nonlinear field for the gradient checks
+        for p in m.parameters():
+            p.mul_(3.0)
+    return m
+
+
+def pose(seed=1):
+    rng = np.random.default_rng(seed)
+    return axis_angle_to_matrix(rng.normal(size=3)), rng.normal(size=3) * 0.1
+
+
+def test_relative_frames_is_inverse_collider_transform_times_handle_frame():
+    rng = np.random.default_rng(2)
+    F = rng.normal(size=(4, 3, 4))
+    R, t = pose()
+    Tc = np.eye(4)
+    Tc[:3, :3], Tc[:3, 3] = R, t
+    Fh = np.concatenate([F, np.tile([0, 0, 0, 1.0], (4, 1, 1))], axis=1)
+    ref = (np.linalg.inv(Tc) @ Fh)[:, :3]  # (H, 3, 4) Eq. 3
+    rel = relative_frames(F, R, t)
+    np.testing.assert_allclose(rel[:, :9].reshape(-1, 3, 3), ref[:, :, :3], atol=1e-12)
+    np.testing.assert_allclose(rel[:, 9:], ref[:, :, 3], atol=1e-12)
+    # the adjoint map
+    g = rng.normal(size=(4, 12))
+    dF = rng.normal(size=F.shape)
+    lhs = np.sum(g * (relative_frames(F + dF, R, t) - relative_frames(F, R, t)))
+    assert np.sum(relative_frames_grad(g, R) * dF) == pytest.approx(lhs, rel=1e-10)
+
+
+@pytest.mark.parametrize("sparse", [True, False])
+def test_folded_fast_path_equals_plain_dense_forward(sparse):
+    mesh, sub = toy_subspace()
+    m = random_field(sub.n_handles, sparse)
+    rng = np.random.default_rng(3)
+    q = sub.rest_state() + rng.normal(size=sub.n_dof) * 0.02
+    R, t = pose()
+    z = (sub.deform(q) - t) @ R
+    rel = relative_frames(sub.frames(q), R, t)
+    with torch.no_grad():
+        ref64 = m.double()(torch.tensor(z), torch.tensor(rel), torch.tensor(sub.weights.toarray())).numpy()
+        m.float()
+    assert np.abs(ref64).max() > 1e-3  # a real, non-trivial output
+    rt = FieldRuntime(m, dtype=np.float64)
+    rt.prepare(sub.frames(q), R, t)
+    r, _ = rt.evaluate(z, sub.weights)
+    np.testing.assert_allclose(r, ref64, atol=1e-6 * np.abs(ref64).max(), rtol=0)
+    # float32 runtime: same to single precision
+    rt32 = FieldRuntime(m, dtype=np.float32)
+    rt32.prepare(sub.frames(q), R, t)
+    r32, _ = rt32.evaluate(z, sub.weights)
+    assert r32.dtype == np.float32
+    np.testing.assert_allclose(r32, ref64, atol=1e-5 * np.abs(ref64).max(), rtol=0)
+
+
+@pytest.mark.parametrize("sparse", [True, False])
+def test_gradients_match_finite_differences(sparse):
+    mesh, sub = toy_subspace()
+    rt = FieldRuntime(random_field(sub.n_handles, sparse), dtype=np.float64)
+    rng = np.random.default_rng(4)
+    q = sub.rest_state() + rng.normal(size=sub.n_dof) * 0.02
+    R, t = pose()
+
+    def f(q, grad=False):
+        z = (sub.deform(q) - t) @ R
+        rt.prepare(sub.frames(q), R, t)
+        return rt.evaluate(z, sub.weights, grad=grad)
+
+    eps = 1e-6
+    r, drdz = f(q, grad=True)
+    z = (sub.deform(q) - t) @ R
+    fd = np.stack([(rt.evaluate(z + eps * e, sub.weights)[0] - rt.evaluate(z - eps * e, sub.weights)[0])
+                   / (2 * eps) for e in np.eye(3)], axis=-1)
+    assert np.abs(drdz).max() > 0.05
+    np.testing.assert_allclose(drdz, fd, atol=1e-7 * np.abs(fd).max() + 1e-9)
+    # dr/dq, through z and through the relative handle frames
+    Jfd = np.stack([(f(q + eps * e)[0] - f(q - eps * e)[0]) / (2 * eps) for e in np.eye(sub.n_dof)], -1)
+    f(q)
+    J = rt.jacobian_q(sub.basis, sub)
+    np.testing.assert_allclose(J, Jfd, atol=1e-7 * np.abs(Jfd).max())
+    v = rng.normal(size=r.shape)
+    g = rt.grad_q(v, sub.basis, sub)
+    np.testing.assert_allclose(g, np.einsum("kc,kcd->d", v, Jfd), atol=1e-7 * np.abs(g).max())
+    # the feature part is not negligible (it is what W(X) sparsifies)
+    Jz_only = np.einsum("kab,kbd->kad", drdz @ R.T, sub.basis.toarray().reshape(len(r), 3, -1))
+    assert np.abs(J - Jz_only).max() > 1e-3 * np.abs(J).max()
+
+
+def test_sparse_field_ignores_handles_outside_the_point_support():
+    mesh, sub = toy_subspace()
+    rt = FieldRuntime(random_field(sub.n_handles, True))
+    q = sub.rest_state()
+    R, t = pose()
+    W = sub.weights.toarray()
+    i = int(np.argmax((W == 0).sum(1)))  # a point with some zero weights
+    h = int(np.flatnonzero(W[i] == 0)[0])
+    F = sub.frames(q)
+    z = (sub.deform(q)[i:i + 1] - t) @ R
+    rt.prepare(F, R, t)
+    r0, _ = rt.evaluate(z, sub.weights[i])
+    F[h, :, 3] += 0.3
+    rt.prepare(F, R, t)
+    r1, _ = rt.evaluate(z, sub.weights[i])
+    np.testing.assert_array_equal(r0, r1)  # Eq. 4: w_h(X) = 0 -> handle h has no influence
+
+
+def _meta(digest="abc123"):
+    return {"scene": "toy", "variant": "small", "scene_digest": digest, "collider": "sphere",
+            "command": "contact-deform-train --data d --out m.pt", "reach": 0.05,
+            "metrics": {"val": {"rel_l2": 0.1}}}
+
+
+def test_checkpoint_round_trip_is_exact_and_small(tmp_path):
+    mesh, sub = toy_subspace()
+    m = random_field(sub.n_handles, True, widths=(64, 64))
+    path = save_checkpoint(tmp_path / "m.pt", m, m.config, m.normalisation(), _meta())
+    assert path.stat().st_size < 400_000
+    scene = SimpleNamespace(name="toy", variant="small", digest=lambda: "abc123")
+    rt2 = load_field(path, scene)
+    rt1 = FieldRuntime(m)
+    assert (rt2.scene_name, rt2.scene_digest, rt2.collider_name, rt2.reach) == ("toy", "abc123", "sphere", 0.05)
+    assert rt2.meta["command"].startswith("contact-deform-train")
+    assert rt2.config == m.config
+    q = sub.rest_state() + 0.01
+    R, t = pose()
+    z = (sub.deform(q) - t) @ R
+    out = []
+    for rt in (rt1, rt2):
+        rt.prepare(sub.frames(q), R, t)
+        out.append(rt.evaluate(z, sub.weights, grad=True))
+    np.testing.assert_array_equal(out[0][0], out[1][0])
+    np.testing.assert_array_equal(out[0][1], out[1][1])
+    m2, meta = load_model(path)
+    for k, v in m.state_dict().items():
+        assert torch.equal(v, m2.state_dict()[k])
+
+
+def test_checkpoint_for_another_scene_is_refused(tmp_path):
+    m = random_field(5, True)
+    path = save_checkpoint(tmp_path / "m.pt", m, m.config, m.normalisation(), _meta("abc123"))
+    other = SimpleNamespace(name="jelly", variant="full", digest=lambda: "fff999")
+    with pytest.raises(CheckpointError) as e:
+        load_field(path, other)
+    msg = str(e.value)
+    assert "abc123" in msg and "fff999" in msg and "toy" in msg and "jelly" in msg
+
+
+def test_truncated_missing_or_malformed_checkpoint_raises(tmp_path):
+    m = random_field(5, True)
+    path = save_checkpoint(tmp_path / "m.pt", m, m.config, m.normalisation(), _meta())
+    data = path.read_bytes()
+    cut = tmp_path / "cut.pt"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="cut.pt"):
+        load_field(cut)
+    with pytest.raises(CheckpointError, match="not found"):
+        load_field(tmp_path / "nope.pt")
+    bad = tmp_path / "bad.pt"
+    torch.save({"format": 1, "kind": "contact_field"}, bad)
+    with pytest.raises(CheckpointError, match="missing"):
+        load_field(bad)
+    junk = tmp_path / "junk.pt"
+    junk.write_text("hello")
+    with pytest.raises(CheckpointError, match="junk.pt"):
+        load_field(junk)
+
+
+def test_sample_files_round_trip_and_resume(tmp_path):
+    n, D = 7, 6
+    write_meta(tmp_path, {"scene": "toy", "variant": "small", "scene_digest": "abc",
+                          "collider": "sphere", "subspace": {"n_handles": 2, "n_dof": D},
+                          "material": {"young": 1e5}, "sampling": {}, "solver": {}})
+    rng = np.random.default_rng(5)
+    written = {}
+    for idx in (3, 0, 11):
+        s = dict(q=rng.normal(size=D), R=np.eye(3), t=rng.normal(size=3), depth=0.01,
+                 contact_node=2, config_index=idx % 2, rotation_index=1,
+                 r=rng.normal(size=(n, 3)), converged=True, iterations=4, residual=1e-9,
+                 seconds=0.5)
+        write_sample(tmp_path, idx, **s)
+        written[idx] = s
+    append_failed(tmp_path, 5, "line search failed")
+    ss = SampleSet(tmp_path)
+    assert ss.meta["format"] == 1 and ss.meta["subspace"]["n_dof"] == D
+    np.testing.assert_array_equal(ss.indices(), [0, 3, 11])
+    assert len(ss) == 3
+    for i, idx in enumerate(ss.indices()):
+        got = ss[i]
+        assert int(got["index"]) == idx
+        np.testing.assert_array_equal(got["q"], written[idx]["q"])
+        np.testing.assert_array_equal(got["r"], written[idx]["r"].astype(np.float32))
+        assert got["r"].dtype == np.float32 and bool(got["converged"])
+    assert ss.failed() == [{"index": 5, "reason": "line search failed"}]
+    assert not list((tmp_path / "samples").glob("*.tmp*"))
+    # a truncated sample file is a DataError naming it
+    p = tmp_path / "samples" / "000003.npz"
+    p.write_bytes(p.read_bytes()[:40])
+    with pytest.raises(DataError, match="000003"):
+        ss.load(3)
+    with pytest.raises(DataError, match="missing arrays"):
+        write_sample(tmp_path, 1, q=np.zeros(D))
+    (tmp_path / "meta.json").write_text(json.dumps({"format": 2}))
+    with pytest.raises(DataError, match="format"):
+        SampleSet(tmp_path)

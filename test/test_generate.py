@@ -1,0 +1,172 @@
+"""contact-deform-generate on the small jelly: files, null space, resume, failures, jobs."""
+import json
+
+import numpy as np
+import pytest
+
+from contact_deform import datagen
+from contact_deform.cli import generate as cli
+from contact_deform.errors import ConfigError, DataError
+from contact_deform.field.data import SampleSet
+from contact_deform.fem import solver as fem_solver
+from contact_deform.scenes import build_scene
+
+TINY = {"configurations": 2, "locations": 2, "rotations": 1, "depths": 2,
+        "candidates": {"paths": 1, "steps": 2}}
+N_SAMPLES = 2 * 2 * 1 * 2
+
+
+def _settings(**over):
+    return datagen.load_settings("jelly", "small", {**TINY, **over})
+
+
+def _run(out, **kw):
+    return datagen.generate("jelly", "sphere", out, "small", kw.pop("settings", _settings()),
+                            progress=False, log=lambda *a: None, **kw)
+
+
+@pytest.fixture(scope="module")
+def full_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("gen_full")
+    summary = _run(out)
+    return out, summary
+
+
+def test_settings_merge_defaults_scene_variant_and_flags():
+    s = datagen.load_settings("jelly", "small", {"locations": 7, "seed": None})
+    assert s.locations == 7 and s.seed == 0  # flag wins, None means "not given"
+    assert s.region_min_z_fraction == 0.2  # jelly section
+    assert s.configurations == 2 and s.candidates.paths == 2  # jelly.variants.small
+    assert s.candidates.pose_candidates == 200  # defaults, merged into the nested section
+    with pytest.raises(ConfigError):
+        datagen.load_settings("jelly", "small", {"locatoins": 3})
+
+
+def test_generation_writes_readable_null_space_samples(full_run):
+    out, summary = full_run
+    assert summary["planned"] == N_SAMPLES and summary["ok"] + summary["not_converged"] == N_SAMPLES
+    assert summary["failed"] == 0
+    s = SampleSet(out)
+    assert len(s) == N_SAMPLES and s.indices().tolist() == list(range(N_SAMPLES))
+    scene = build_scene("jelly", "small")
+    assert s.meta["scene_digest"] == scene.digest() and s.meta["collider"] == "sphere"
+    assert s.meta["subspace"] == {"n_handles": scene.subspace.n_handles, "n_dof": scene.subspace.n_dof}
+    for key in ("material", "sampling", "solver"):
+        assert key in s.meta
+    U = scene.subspace.basis
+    col_norm = np.sqrt(np.asarray(U.multiply(U).sum(axis=0)).ravel()).max()
+    plan = json.loads((out / "plan.json").read_text())
+    for z in s:
+        r = z["r"]
+        assert r.dtype == np.float32 and r.shape == (scene.mesh.n_nodes, 3)
+        d = r.astype(np.float64) @ z["R"].T  # back to world: d = R r
+        assert np.abs(d).max() > 1e-4  # the collider did deform it
+        # the target lies in the null space of the basis: U^T d ~ 0 (float32 rounding)
+        assert np.linalg.norm(U.T @ d.ravel()) <= 1e-6 * col_norm * np.linalg.norm(d)
+        assert np.allclose(d[scene.fixed_nodes], 0.0)
+        assert bool(z["converged"]) and z["residual"] < 1e-5
+        task = plan["tasks"][int(z["index"]) // 2]
+        assert int(z["contact_node"]) == task["contact_node"]
+        assert np.isclose(float(z["depth"]), task["depths"][int(z["index"]) % 2])
+        # the collider pose puts the sphere's leading point depth below the contact point
+        p = np.asarray(task["point"])
+        phi, _ = scene.colliders["sphere"].sdf_world(
+            datagen.Pose(z["R"], z["t"]) if hasattr(datagen, "Pose") else _pose(z), p[None])
+        assert abs(phi[0] + float(z["depth"])) < 1e-9
+    depths = [plan["tasks"][t]["depths"] for t in range(len(plan["tasks"]))]
+    assert all(0 < a < b <= 0.02 * 1.1 for a, b in depths)
+
+
+def _pose(z):
+    from contact_deform.geometry import Pose
+
+    return Pose(z["R"], z["t"])
+
+
+def test_plan_is_deterministic_given_the_seed():
+    scene = build_scene("jelly", "small")
+    a = datagen.build_plan(scene, "sphere", _settings())
+    b = datagen.build_plan(scene, "sphere", _settings())
+    c = datagen.build_plan(scene, "sphere", _settings(seed=1))
+    strip = lambda p: {k: v for k, v in p.items() if k != "configuration_seconds"}  # noqa: E731
+    assert json.dumps(strip(a)) == json.dumps(strip(b))
+    assert json.dumps(strip(a)) != json.dumps(strip(c))
+    assert a["configuration_candidate_indices"][0] == 0  # the rest state is picked first
+
+
+def test_interrupted_generation_resumes_without_redoing_samples(tmp_path, full_run):
+    ref, _ = full_run
+    out = tmp_path / "gen"
+    first = _run(out, limit=3)  # stops in the middle of task 1 (2 depths per task)
+    assert first["ok"] + first["not_converged"] == 3 and first["left_after_limit"] == N_SAMPLES - 3
+    files = sorted((out / "samples").glob("*.npz"))
+    assert [f.name for f in files] == ["000000.npz", "000001.npz", "000002.npz"]
+    mtimes = {f.name: f.stat().st_mtime_ns for f in files}
+    second = _run(out)
+    assert second["already_done"] == 3 and second["to_solve"] == N_SAMPLES - 3
+    assert second["ok"] + second["not_converged"] == N_SAMPLES - 3
+    assert {f.name: f.stat().st_mtime_ns for f in files} == mtimes  # not rewritten
+    a, b = SampleSet(out), SampleSet(ref)
+    assert a.indices().tolist() == b.indices().tolist()
+    for i in a.indices():
+        za, zb = a.load(i), b.load(i)
+        assert np.array_equal(za["R"], zb["R"]) and np.array_equal(za["t"], zb["t"])
+        # sample 3 was warm-started from the float32 file of sample 2: equal to solver tolerance
+        assert np.abs(za["r"] - zb["r"]).max() <= 1e-3 * np.abs(zb["r"]).max()
+    third = _run(out)
+    assert third["to_solve"] == 0 and third["already_done"] == N_SAMPLES
+
+
+def test_a_different_request_on_the_same_directory_is_refused(tmp_path, full_run):
+    ref, _ = full_run
+    with pytest.raises(DataError, match="seed"):
+        _run(ref, settings=_settings(seed=5))
+
+
+def test_failed_solves_are_recorded_skipped_and_retried(tmp_path, monkeypatch):
+    out = tmp_path / "gen"
+    real = fem_solver.NullSpaceSolver.solve
+    calls = {"n": 0}
+
+    def flaky(self, x_s, collider, pose, d0=None):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise fem_solver.SolverError("injected failure")
+        return real(self, x_s, collider, pose, d0)
+
+    monkeypatch.setattr(fem_solver.NullSpaceSolver, "solve", flaky)
+    s1 = _run(out, limit=4)
+    assert s1["failed"] == 1 and s1["ok"] + s1["not_converged"] == 3
+    rec = SampleSet(out).failed()
+    assert len(rec) == 1 and rec[0]["index"] == 1 and "injected failure" in rec[0]["reason"]
+    assert not (out / "samples" / "000001.npz").exists()
+    monkeypatch.setattr(fem_solver.NullSpaceSolver, "solve", real)
+    s2 = _run(out)
+    assert s2["skipped_failed"] == 1 and s2["to_solve"] == N_SAMPLES - 4
+    s3 = _run(out, retry_failed=True)
+    assert s3["to_solve"] == 1 and s3["ok"] + s3["not_converged"] == 1
+    assert len(SampleSet(out)) == N_SAMPLES and SampleSet(out).failed() == []
+
+
+def test_cli_with_two_jobs_matches_the_serial_run(tmp_path, full_run, capsys):
+    ref, _ = full_run
+    out = tmp_path / "gen"
+    args = ["--scene", "jelly", "--variant", "small", "--collider", "sphere", "--out", str(out),
+            "--configurations", "2", "--locations", "2", "--rotations", "1", "--depths", "2",
+            "--jobs", "2", "--no-progress", "--summary", str(tmp_path / "s.json")]
+    # the small variant's candidate pushes (paths 2) differ from TINY's: use TINY's via YAML
+    cfg = tmp_path / "gen.yaml"
+    import yaml
+
+    data = yaml.safe_load(open(datagen.read_yaml.__globals__["config_dir"]() / "generate.yaml"))
+    data["jelly"]["variants"]["small"]["candidates"] = {"paths": 1, "steps": 2}
+    cfg.write_text(yaml.safe_dump(data))
+    assert cli.main(args + ["--config", str(cfg)]) == 0
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary["ok"] + summary["not_converged"] == N_SAMPLES
+    assert "samples planned" in capsys.readouterr().out
+    a, b = SampleSet(out), SampleSet(ref)
+    assert a.indices().tolist() == b.indices().tolist()
+    for i in a.indices():
+        assert np.allclose(a.load(i)["r"], b.load(i)["r"], rtol=0, atol=1e-7)
+    assert cli.main(args[:-2] + ["--config", str(cfg), "--scene", "jelly", "--collider", "cube"]) == 2

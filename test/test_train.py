@@ -1,0 +1,196 @@
+"""Training: an analytic collider-space field is recovered; loss terms; split; baselines; CLI."""
+import json
+import sys
+import types
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import torch
+
+from contact_deform.errors import CheckpointError
+from contact_deform.field.baselines import (FieldPredictor, ObjectSpaceConfig, SubspaceOnly,
+                                            load_predictor, train_object_space)
+from contact_deform.field.checkpoint import load_field, save_checkpoint
+from contact_deform.field.data import write_meta, write_sample
+from contact_deform.field.model import FieldConfig, FieldRuntime
+from contact_deform.field.train import (TrainConfig, _Tensors, build_data, loss_terms,
+                                        split_groups, train_field)
+from contact_deform.geometry import axis_angle_to_matrix
+from contact_deform.mesh import box_tet_mesh
+from contact_deform.subspace.base import LinearSubspace
+
+torch.set_num_threads(1)
+AMP, SIG, AXIS = 0.005, 0.04, np.array([0.0, 0.0, 1.0])
+
+
+def toy_subspace(H=5, shape=(8, 4, 4), seed=0):
+    rng = np.random.default_rng(seed)
+    mesh = box_tet_mesh([0, 0, 0], [0.2, 0.1, 0.1], shape)
+    X = mesh.nodes
+    c = X[rng.choice(len(X), H, replace=False)]
+    w = np.exp(-((X[:, None] - c[None]) ** 2).sum(-1) / 0.005)
+    w[w < np.sort(w, 1)[:, -3][:, None]] = 0
+    w /= w.sum(1, keepdims=True)
+    return mesh, LinearSubspace(X, np.zeros(H, np.int8), c, sp.csr_matrix(w))
+
+
+def analytic_r(z):
+    """(k,3) r = a exp(-|z|^2 / s^2) n: a bump along the collider axis, collider frame."""
+    return AMP * np.exp(-(z ** 2).sum(1) / SIG ** 2)[:, None] * AXIS
+
+
+def synthetic_samples(mesh, sub, n_configs, n_poses, seed):
+    g = np.random.default_rng(seed)
+    out = []
+    for ci in range(n_configs):
+        q = sub.rest_state() + g.normal(size=sub.n_dof) * 0.005
+        xs = sub.deform(q)
+        for p in range(n_poses):
+            R = axis_angle_to_matrix(g.normal(size=3))
+            node = int(g.choice(mesh.surface_nodes))
+            t = xs[node] + g.normal(size=3) * 0.01
+            out.append(dict(q=q, R=R, t=t, r=analytic_r((xs - t) @ R).astype(np.float32),
+                            depth=0.01, contact_node=node, config_index=ci, rotation_index=p,
+                            converged=True, iterations=1, residual=0.0, seconds=0.0))
+    return out
+
+
+def rel_l2(pred, samples):
+    num = sum(((p - s["r"] @ s["R"].T) ** 2).sum() for p, s in zip(pred, samples))
+    den = sum(((s["r"] @ s["R"].T) ** 2).sum() for s in samples)
+    return float(np.sqrt(num / den))
+
+
+FAST = dict(epochs=200, batch_size=1024, lr=1e-2, patience=50, progress=False)
+
+
+@pytest.fixture(scope="module")
+def trained():
+    mesh, sub = toy_subspace()
+    train = synthetic_samples(mesh, sub, 4, 50, seed=1)
+    res = train_field(train, mesh, sub, FieldConfig(sub.n_handles, (32, 32)), TrainConfig(**FAST))
+    return mesh, sub, train, res
+
+
+def test_training_recovers_an_analytic_collider_space_field(trained):
+    mesh, sub, _, res = trained
+    held_out = synthetic_samples(mesh, sub, 2, 10, seed=2)  # new configurations and poses
+    pred = FieldPredictor(FieldRuntime(res.model), sub)
+    err = rel_l2([pred.predict(s) for s in held_out], held_out)
+    assert err < 0.05, err
+    # and off the mesh nodes: random collider-frame points near the contact
+    rng = np.random.default_rng(7)
+    s = held_out[0]
+    rt = pred.rt
+    rt.prepare(sub.frames(s["q"]), s["R"], s["t"])
+    z = (sub.deform(s["q"]) - s["t"]) @ s["R"]
+    zc = z[np.linalg.norm(z, axis=1) < 1.5 * SIG]
+    zp = zc[rng.integers(0, len(zc), 200)] + rng.normal(size=(200, 3)) * 0.003
+    node = np.argmin(((z[:, None] - zp[None]) ** 2).sum(-1), axis=0)
+    r, _ = rt.evaluate(zp, sub.weights[node])
+    ref = analytic_r(zp)
+    assert np.linalg.norm(r - ref) / np.linalg.norm(ref) < 0.1
+    assert SubspaceOnly(mesh.n_nodes).predict(s).shape == (mesh.n_nodes, 3)
+
+
+def test_history_logs_named_loss_terms_and_split_is_by_configuration(trained):
+    mesh, sub, train, res = trained
+    h = res.history[-1]
+    for k in ("train_node_l2", "train_edge_l2", "train_total", "val_node_l2", "val_edge_l2",
+              "val_total", "val_rel_l2"):
+        assert np.isfinite(h[k]), k
+    assert h["train_edge_l2"] > 0
+    m = res.metrics
+    assert m["n_val_samples"] == 50 and m["n_train_samples"] == 150  # 1 of 4 configurations
+    assert 0 < m["reach"] < 0.2 and m["val"]["rel_l2"] < 0.05
+    groups = np.array([s["config_index"] for s in train])
+    val = split_groups(groups, 0.2, 0)
+    assert not set(groups[val]) & set(groups[~val])
+    assert not split_groups(np.zeros(5, int), 0.2, 0).any()  # one group: nothing held out
+
+
+def test_loss_terms_match_a_direct_computation():
+    mesh, sub = toy_subspace(shape=(4, 2, 2))
+    samples = synthetic_samples(mesh, sub, 2, 3, seed=3)
+    cfg = TrainConfig(progress=False)
+    data = build_data(samples, mesh, sub, cfg)
+    from contact_deform.field.features import Normalisation
+
+    norm = Normalisation.fit(data.nodes.z, data.rel, data.nodes.r)
+    from contact_deform.field.model import ContactField
+
+    model = ContactField(FieldConfig(sub.n_handles, (8, 8)), norm)
+    T = _Tensors(data, np.ones(len(samples), bool), norm, torch.device("cpu"))
+    sel_n, sel_e = torch.arange(T.n_nodes), torch.arange(T.n_edges)
+    with torch.no_grad():
+        terms = loss_terms(model, T, sel_n, sel_e, edge_weight=2.0)
+    rt = FieldRuntime(model)
+    pred = {}
+    for s, smp in enumerate(samples):
+        rt.prepare(sub.frames(smp["q"]), smp["R"], smp["t"])
+        pred[s] = rt.evaluate((sub.deform(smp["q"]) - smp["t"]) @ smp["R"], sub.weights)[0]
+    P = data.nodes
+    e = (np.stack([pred[s][i] for s, i in zip(P.sid, P.node)]) - P.r) / norm.r_std
+    node = np.mean((e ** 2).sum(1))
+    A, B = data.edges_a, data.edges_b
+    dp = np.stack([pred[s][a] - pred[s][b] for s, a, b in zip(A.sid, A.node, B.node)])
+    edge = np.mean((((dp - (A.r - B.r)) / norm.r_std) ** 2).sum(1))
+    assert float(terms["node_l2"]) == pytest.approx(node, rel=1e-4)
+    assert float(terms["edge_l2"]) == pytest.approx(edge, rel=1e-4)
+    assert float(terms["total"]) == pytest.approx(node + 2.0 * edge, rel=1e-4)
+
+
+def test_baselines_train_and_round_trip(tmp_path):
+    mesh, sub = toy_subspace(shape=(4, 2, 2))
+    samples = synthetic_samples(mesh, sub, 3, 8, seed=4)
+    cfg = TrainConfig(epochs=30, lr=3e-3, progress=False)
+    obj, metrics = train_object_space(samples, sub, ObjectSpaceConfig(8, (16, 16)), cfg)
+    u = obj.predict(samples[0])
+    assert u.shape == (mesh.n_nodes, 3) and np.all(np.isfinite(u))
+    scene = SimpleNamespace(name="toy", variant="small", digest=lambda: "d1", subspace=sub)
+    meta = {"scene": "toy", "variant": "small", "scene_digest": "d1", "collider": "sphere"}
+    p = obj.save(tmp_path / "obj.pt", meta)
+    again = load_predictor(p, scene)
+    np.testing.assert_allclose(again.predict(samples[1]), obj.predict(samples[1]), atol=1e-6)
+    with pytest.raises(CheckpointError, match="d1"):
+        load_predictor(p, SimpleNamespace(name="x", variant="full", digest=lambda: "d2"))
+    dense = train_field(samples, mesh, sub, FieldConfig(sub.n_handles, (8, 8), sparse=False),
+                        TrainConfig(epochs=3, progress=False))
+    save_checkpoint(tmp_path / "dense.pt", dense.model, dense.model.config, dense.normalisation,
+                    {**meta, "method": "dense"})
+    pd = load_predictor(tmp_path / "dense.pt", scene)
+    assert pd.name == "dense" and pd.predict(samples[0]).shape == (mesh.n_nodes, 3)
+
+
+def test_cli_trains_from_a_sample_directory_and_records_the_command(tmp_path, monkeypatch):
+    mesh, sub = toy_subspace(shape=(4, 2, 2))
+    scene = SimpleNamespace(name="toy", variant="small", mesh=mesh, subspace=sub,
+                            digest=lambda: "feed")
+    fake = types.ModuleType("contact_deform.scenes")
+    fake.build_scene = lambda name, variant="full": scene
+    monkeypatch.setitem(sys.modules, "contact_deform.scenes", fake)
+    import contact_deform
+
+    monkeypatch.setattr(contact_deform, "scenes", fake, raising=False)
+    data = tmp_path / "data"
+    write_meta(data, {"scene": "toy", "variant": "small", "scene_digest": "feed", "collider": "sphere",
+                      "subspace": {"n_handles": sub.n_handles, "n_dof": sub.n_dof}})
+    for i, s in enumerate(synthetic_samples(mesh, sub, 3, 6, seed=5)):
+        write_sample(data, i, **s)
+    from contact_deform.cli.train import main
+
+    out = tmp_path / "m.pt"
+    argv = ["--data", str(data), "--out", str(out), "--epochs", "3", "--width", "16",
+            "--no-progress", "--seed", "1", "--configurations", "2"]
+    assert main(argv) == 0
+    rt = load_field(out, scene)
+    assert rt.config.widths == (16, 16) and rt.config.sparse and rt.collider_name == "sphere"
+    assert rt.meta["command"] == "contact-deform-train " + " ".join(argv)
+    assert (tmp_path / "m.pt.cmd.txt").read_text().strip() == rt.meta["command"]
+    info = json.loads((tmp_path / "m.pt.json").read_text())
+    assert info["data_info"]["train_configurations"] == 2 and info["data_info"]["samples_used"] == 12
+    assert main(["--data", str(data), "--out", str(tmp_path / "o.pt"), "--epochs", "2",
+                 "--method", "object_space", "--no-progress"]) == 0
+    assert load_predictor(tmp_path / "o.pt", scene).name == "object_space"
