@@ -15,6 +15,10 @@ default:
   kinematic_bones: false    # skeleton: bones set to the FK target (true) or pulled by springs
   bone_spring_frequency: 30.0  # [Hz] spring bone -> FK target (mass-weighted, 12 dof per bone)
   tether_frequency: 0.0     # [Hz] soft spring of every free handle to its rest (0 = off)
+  field_linearised: true    # evaluate each field once per substep (with its Jacobian) and
+                            # linearise it for the Newton iterations (false: every iterate)
+  contact_hessian_rows: 256 # Gauss-Newton contact Hessian from at most this many contact
+                            # rows (evenly strided, rescaled; the gradient stays exact; 0: all)
   culling: true             # skip colliders / points out of reach (false: evaluate everything)
   reach: 0.02               # field reach beyond the collider surface [m] (a field's own wins)
   reach_margin: 0.01        # extra margin for the per-step candidate points [m]

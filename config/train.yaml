@@ -7,7 +7,7 @@ field:
 train:
   epochs: 300
   batch_size: 4096      # points per step (nodes + 2 x edge pairs)
-  lr: 0.003
+  lr: 0.01
   lr_final: 0.0001      # cosine decay
   edge_weight: 1.0      # surface-edge difference term (Sec. 4.1)
   edge_fraction: 0.25

@@ -279,52 +279,75 @@ class StarPrism(Collider):
                 "n_points": int(self.n_points), "half_height": float(self.half_height)}
 
 
-def closest_points_on_triangles(p: np.ndarray, tri: np.ndarray, chunk: int = 1 << 19):
-    """Brute-force closest surface points (vectorised, chunked over points).
-
-    p (k, 3), tri (f, 3, 3). Returns closest (k, 3), distance (k,), triangle index (k,).
-    A point's candidates are the plane projection (where it falls inside the triangle)
-    and the closest point on each of the three edges.
-    """
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+def closest_on_triangles(q: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray):
+    """Closest points (N, 3) and distances (N,) of points q (N, 3) on triangles (a, b, c)
+    (each (N, 3)), pairwise: the plane projection where it falls inside the triangle,
+    else the closest point on one of the three edges."""
     n = np.cross(b - a, c - a)
     n /= np.maximum(np.linalg.norm(n, axis=1), _EPS)[:, None]
-    edges = np.stack([a, b, c], 1), np.stack([b, c, a], 1)  # (f, 3, 3) starts, ends
-    rows = max(1, chunk // max(1, len(tri)))
-    out_c = np.empty_like(p)
-    out_d = np.empty(len(p))
-    out_t = np.empty(len(p), dtype=np.int64)
-    for s in range(0, len(p), rows):  # loop over chunks of points, not over points
-        q = p[s:s + rows]
-        # plane projection and its barycentric inside test
-        h = np.einsum("kfd,fd->kf", q[:, None] - a[None], n)
-        proj = q[:, None] - h[..., None] * n[None]  # (k, f, 3)
-        inside = np.ones(h.shape, bool)
-        for e0, e1 in ((a, b), (b, c), (c, a)):
-            inside &= np.einsum("kfd,fd->kf", np.cross(e1 - e0, proj - e0[None]), n) >= 0
-        best_d = np.where(inside, np.abs(h), np.inf)
-        best_c = proj
-        for e in range(3):
-            A, B = edges[0][:, e], edges[1][:, e]
-            AB = B - A
-            t = np.clip(np.einsum("kfd,fd->kf", q[:, None] - A[None], AB)
-                        / np.maximum(np.einsum("fd,fd->f", AB, AB), _EPS), 0.0, 1.0)
-            cp = A[None] + t[..., None] * AB[None]
-            de = np.linalg.norm(q[:, None] - cp, axis=2)
-            better = de < best_d
-            best_d = np.where(better, de, best_d)
-            best_c = np.where(better[..., None], cp, best_c)
-        j = np.argmin(best_d, axis=1)
-        kk = np.arange(len(q))
-        out_c[s:s + rows] = best_c[kk, j]
-        out_d[s:s + rows] = best_d[kk, j]
-        out_t[s:s + rows] = j
-    return out_c, out_d, out_t
+    h = np.einsum("nd,nd->n", q - a, n)
+    proj = q - h[:, None] * n
+    inside = np.ones(len(q), bool)
+    for e0, e1 in ((a, b), (b, c), (c, a)):
+        inside &= np.einsum("nd,nd->n", np.cross(e1 - e0, proj - e0), n) >= 0
+    best_d = np.where(inside, np.abs(h), np.inf)
+    best_c = proj
+    for e0, e1 in ((a, b), (b, c), (c, a)):
+        E = e1 - e0
+        t = np.clip(np.einsum("nd,nd->n", q - e0, E) / np.maximum(np.einsum("nd,nd->n", E, E), _EPS),
+                    0.0, 1.0)
+        cp = e0 + t[:, None] * E
+        de = np.linalg.norm(q - cp, axis=1)
+        better = de < best_d
+        best_d = np.where(better, de, best_d)
+        best_c = np.where(better[:, None], cp, best_c)
+    return best_c, best_d
+
+
+class _TriangleIndex:
+    """Exact closest-point queries on a triangle soup, pruned with k-d trees.
+
+    The nearest vertex gives an upper bound u on a point's distance; a triangle with
+    centroid c and circumscribing radius rho can only be closer if |p - c| <= u + rho,
+    so only those candidate pairs are evaluated (vectorised over pairs)."""
+
+    def __init__(self, tri: np.ndarray):
+        from scipy.spatial import cKDTree
+
+        self.tri = tri  # (f, 3, 3)
+        cen = tri.mean(axis=1)
+        self.rho = float(np.linalg.norm(tri - cen[:, None], axis=2).max())
+        self.vtree = cKDTree(tri.reshape(-1, 3))
+        self.ctree = cKDTree(cen)
+
+    def query(self, p: np.ndarray, chunk: int = 1 << 18):
+        """closest (k, 3), distance (k,), triangle index (k,) for points p (k, 3)."""
+        import itertools
+
+        out_c, out_d, out_t = np.empty_like(p), np.empty(len(p)), np.empty(len(p), np.int64)
+        if len(p) == 0:
+            return out_c, out_d, out_t
+        upper, _ = self.vtree.query(p)
+        lists = self.ctree.query_ball_point(p, upper + self.rho + 1e-12)
+        cnt = np.fromiter((len(x) for x in lists), np.int64, len(p))
+        tri_id = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(cnt.sum()))
+        pt_id = np.repeat(np.arange(len(p)), cnt)
+        d = np.empty(len(tri_id))
+        c = np.empty((len(tri_id), 3))
+        for s in range(0, len(tri_id), chunk):  # chunks of pairs bound the memory
+            sl = slice(s, s + chunk)
+            T = self.tri[tri_id[sl]]
+            c[sl], d[sl] = closest_on_triangles(p[pt_id[sl]], T[:, 0], T[:, 1], T[:, 2])
+        order = np.lexsort((d, pt_id))  # per point, nearest pair first
+        first = order[np.r_[0, np.cumsum(cnt)[:-1]]]
+        out_c[:], out_d[:], out_t[:] = c[first], d[first], tri_id[first]
+        return out_c, out_d, out_t
 
 
 class MeshCollider(Collider):
-    """Any closed triangle mesh (collider frame). Exact unsigned distance by a vectorised
-    closest-point search; the sign from ``trimesh.contains`` (ray tests, embreex)."""
+    """Any closed triangle mesh (collider frame). Exact unsigned distance by a pruned,
+    vectorised closest-point search (trimesh.proximity needs rtree, not installed here);
+    the sign from ``trimesh.contains`` (ray tests, embreex)."""
 
     kind = "mesh"
 
@@ -336,13 +359,13 @@ class MeshCollider(Collider):
         self.mesh = mesh.copy()
         self.name = name
         self.source = source
-        self._tri = np.asarray(self.mesh.triangles, dtype=np.float64)  # (f, 3, 3)
+        self._index = _TriangleIndex(np.asarray(self.mesh.triangles, dtype=np.float64))
         self._normals = np.asarray(self.mesh.face_normals, dtype=np.float64)  # (f, 3)
         self.radius = float(np.linalg.norm(self.mesh.vertices, axis=1).max())
 
     def sdf(self, p):
         p = _points(p)
-        c, d, t = closest_points_on_triangles(p, self._tri)
+        c, d, t = self._index.query(p)
         s = np.where(self.mesh.contains(p), -1.0, 1.0) if len(p) else np.zeros(0)
         g = s[:, None] * (p - c) / np.maximum(d, _EPS)[:, None]
         on = d < 1e-10

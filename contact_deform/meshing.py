@@ -141,8 +141,12 @@ def lattice_tet_mesh(body: SDF | trimesh.Trimesh, bounds, spacing: float, *,
     keeping the tets whose centroid is inside the body.
 
     body: a signed distance callable (inside: phi(centroid) < offset) or a closed
-    trimesh.Trimesh (inside: ``contains``, ``offset`` ignored).
+    trimesh.Trimesh (inside: ``contains``, ``offset`` ignored; ``bounds=None``: its own).
     """
+    if bounds is None:
+        if not isinstance(body, trimesh.Trimesh):
+            raise MeshError("lattice_tet_mesh: a procedural (SDF) body needs explicit bounds")
+        bounds = body.bounds
     lo, (nx, ny, nz) = _grid(bounds, spacing)
     i, j, k = (a.ravel() for a in np.meshgrid(np.arange(nx), np.arange(ny), np.arange(nz),
                                               indexing="ij"))

@@ -180,21 +180,20 @@ def _build_jelly(spec: SceneSpec, var: VariantSpec):
     top_c = int(np.argmin(np.linalg.norm(X - [0.0, 0.0, size[2]], axis=1)))
     hs = spec.handles
     n_point = int(hs.get("n_point", 8))
-    singles = [top_c] if hs.get("top_frame", True) else []
+    top = bool(hs.get("top_frame", True))
+    singles = [top_c] if top else []
     singles += list(furthest_point_sampling(X, n_point, initial=np.r_[bottom, singles]))
     # Weight solve with every bottom node a Dirichlet handle, then merge those columns:
     # the base handle has weight exactly 1 on the fixed face (Section 3.1 weights).
     nodes = np.r_[bottom, singles].astype(np.int64)
-    frame_mask = np.r_[np.ones(len(bottom), bool), [hs.get("top_frame", True)],
-                       np.zeros(n_point, bool)][:len(nodes)]
+    frame_mask = np.r_[np.ones(len(bottom), bool), np.full(int(top), True), np.zeros(n_point, bool)]
     Wfull = biharmonic_weights(mesh, nodes, frame=frame_mask)
     nb = len(bottom)
     merge = sp.block_diag([sp.csr_matrix(np.ones((nb, 1))), sp.identity(len(singles))]).tocsr()
     W = sp.csr_matrix(Wfull @ merge)
     kinds = np.r_[[FRAME], np.where(frame_mask[nb:], FRAME, POINT)].astype(np.int8)
     centres = np.vstack([[0.0, 0.0, 0.0], X[singles]])
-    names = ["base"] + (["top"] if hs.get("top_frame", True) else []) + \
-        [f"p{i}" for i in range(n_point)]
+    names = ["base"] + (["top"] if top else []) + [f"p{i}" for i in range(n_point)]
     fixed = np.zeros(len(kinds), bool)
     fixed[0] = True
     edges = handle_graph(W, k=int(hs.get("graph_k", 4)))

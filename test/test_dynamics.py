@@ -39,7 +39,7 @@ def box_scene(shape=(4, 4, 3), anchored=True, young=2e4):
 
 
 def cfg(**kw):
-    base = dict(cubature_elements=0, gravity=(0.0, 0.0, 0.0), substeps=1, newton_iterations=6,
+    base = dict(cubature_elements=0, field_linearised=False, contact_hessian_rows=0, gravity=(0.0, 0.0, 0.0), substeps=1, newton_iterations=6,
                 elastic_hessian_every=1, contact_stiffness=2e6, reach=0.03, taper_width=0.008)
     base.update(kw)
     return SimConfig(**base)

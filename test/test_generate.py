@@ -9,11 +9,14 @@ from contact_deform.cli import generate as cli
 from contact_deform.errors import ConfigError, DataError
 from contact_deform.field.data import SampleSet
 from contact_deform.fem import solver as fem_solver
+from contact_deform.geometry import Pose
+from contact_deform.paths import config_dir
 from contact_deform.scenes import build_scene
 
-TINY = {"configurations": 2, "locations": 2, "rotations": 1, "depths": 2,
+TINY = {"configurations": 2, "locations": 2, "rotations": 1, "depths": 2, "max_depth": 0.01,
         "candidates": {"paths": 1, "steps": 2}}
 N_SAMPLES = 2 * 2 * 1 * 2
+COLLIDER = "sphere"
 
 
 def _settings(**over):
@@ -21,7 +24,7 @@ def _settings(**over):
 
 
 def _run(out, **kw):
-    return datagen.generate("jelly", "sphere", out, "small", kw.pop("settings", _settings()),
+    return datagen.generate("jelly", COLLIDER, out, "small", kw.pop("settings", _settings()),
                             progress=False, log=lambda *a: None, **kw)
 
 
@@ -49,7 +52,7 @@ def test_generation_writes_readable_null_space_samples(full_run):
     s = SampleSet(out)
     assert len(s) == N_SAMPLES and s.indices().tolist() == list(range(N_SAMPLES))
     scene = build_scene("jelly", "small")
-    assert s.meta["scene_digest"] == scene.digest() and s.meta["collider"] == "sphere"
+    assert s.meta["scene_digest"] == scene.digest() and s.meta["collider"] == COLLIDER
     assert s.meta["subspace"] == {"n_handles": scene.subspace.n_handles, "n_dof": scene.subspace.n_dof}
     for key in ("material", "sampling", "solver"):
         assert key in s.meta
@@ -68,26 +71,21 @@ def test_generation_writes_readable_null_space_samples(full_run):
         task = plan["tasks"][int(z["index"]) // 2]
         assert int(z["contact_node"]) == task["contact_node"]
         assert np.isclose(float(z["depth"]), task["depths"][int(z["index"]) % 2])
-        # the collider pose puts the sphere's leading point depth below the contact point
-        p = np.asarray(task["point"])
-        phi, _ = scene.colliders["sphere"].sdf_world(
-            datagen.Pose(z["R"], z["t"]) if hasattr(datagen, "Pose") else _pose(z), p[None])
-        assert abs(phi[0] + float(z["depth"])) < 1e-9
+        # the collider's support point along -normal sits depth below the contact point
+        p, n = np.asarray(task["point"]), np.asarray(task["normal"])
+        col = scene.colliders[COLLIDER]
+        lead = z["R"] @ col.support(z["R"].T @ -n) + z["t"]
+        assert np.allclose(lead, p - float(z["depth"]) * n, atol=1e-12)
+        assert np.isclose(np.linalg.norm(n), 1.0) and np.allclose(p, scene.subspace.deform(z["q"])[task["contact_node"]])
     depths = [plan["tasks"][t]["depths"] for t in range(len(plan["tasks"]))]
-    assert all(0 < a < b <= 0.02 * 1.1 for a, b in depths)
-
-
-def _pose(z):
-    from contact_deform.geometry import Pose
-
-    return Pose(z["R"], z["t"])
+    assert all(0 < a < b <= 0.01 for a, b in depths)
 
 
 def test_plan_is_deterministic_given_the_seed():
     scene = build_scene("jelly", "small")
-    a = datagen.build_plan(scene, "sphere", _settings())
-    b = datagen.build_plan(scene, "sphere", _settings())
-    c = datagen.build_plan(scene, "sphere", _settings(seed=1))
+    a = datagen.build_plan(scene, COLLIDER, _settings())
+    b = datagen.build_plan(scene, COLLIDER, _settings())
+    c = datagen.build_plan(scene, COLLIDER, _settings(seed=1))
     strip = lambda p: {k: v for k, v in p.items() if k != "configuration_seconds"}  # noqa: E731
     assert json.dumps(strip(a)) == json.dumps(strip(b))
     assert json.dumps(strip(a)) != json.dumps(strip(c))
@@ -135,30 +133,31 @@ def test_failed_solves_are_recorded_skipped_and_retried(tmp_path, monkeypatch):
         return real(self, x_s, collider, pose, d0)
 
     monkeypatch.setattr(fem_solver.NullSpaceSolver, "solve", flaky)
-    s1 = _run(out, limit=4)
-    assert s1["failed"] == 1 and s1["ok"] + s1["not_converged"] == 3
+    one = _settings(configurations=1)  # 4 samples, no candidate pushes
+    s1 = _run(out, limit=3, settings=one)
+    assert s1["failed"] == 1 and s1["ok"] + s1["not_converged"] == 2
     rec = SampleSet(out).failed()
     assert len(rec) == 1 and rec[0]["index"] == 1 and "injected failure" in rec[0]["reason"]
     assert not (out / "samples" / "000001.npz").exists()
     monkeypatch.setattr(fem_solver.NullSpaceSolver, "solve", real)
-    s2 = _run(out)
-    assert s2["skipped_failed"] == 1 and s2["to_solve"] == N_SAMPLES - 4
-    s3 = _run(out, retry_failed=True)
+    s2 = _run(out, settings=one)
+    assert s2["skipped_failed"] == 1 and s2["to_solve"] == 1
+    s3 = _run(out, retry_failed=True, settings=one)
     assert s3["to_solve"] == 1 and s3["ok"] + s3["not_converged"] == 1
-    assert len(SampleSet(out)) == N_SAMPLES and SampleSet(out).failed() == []
+    assert len(SampleSet(out)) == 4 and SampleSet(out).failed() == []
 
 
 def test_cli_with_two_jobs_matches_the_serial_run(tmp_path, full_run, capsys):
     ref, _ = full_run
     out = tmp_path / "gen"
-    args = ["--scene", "jelly", "--variant", "small", "--collider", "sphere", "--out", str(out),
-            "--configurations", "2", "--locations", "2", "--rotations", "1", "--depths", "2",
+    args = ["--scene", "jelly", "--variant", "small", "--collider", COLLIDER, "--out", str(out),
+            "--configurations", "2", "--locations", "2", "--rotations", "1", "--depths", "2", "--max-depth", "0.01",
             "--jobs", "2", "--no-progress", "--summary", str(tmp_path / "s.json")]
     # the small variant's candidate pushes (paths 2) differ from TINY's: use TINY's via YAML
     cfg = tmp_path / "gen.yaml"
     import yaml
 
-    data = yaml.safe_load(open(datagen.read_yaml.__globals__["config_dir"]() / "generate.yaml"))
+    data = yaml.safe_load((config_dir() / "generate.yaml").read_text())
     data["jelly"]["variants"]["small"]["candidates"] = {"paths": 1, "steps": 2}
     cfg.write_text(yaml.safe_dump(data))
     assert cli.main(args + ["--config", str(cfg)]) == 0
@@ -166,7 +165,10 @@ def test_cli_with_two_jobs_matches_the_serial_run(tmp_path, full_run, capsys):
     assert summary["ok"] + summary["not_converged"] == N_SAMPLES
     assert "samples planned" in capsys.readouterr().out
     a, b = SampleSet(out), SampleSet(ref)
+    assert a.meta["scene_digest"] == b.meta["scene_digest"]  # (fails if the scene code changed)
     assert a.indices().tolist() == b.indices().tolist()
-    for i in a.indices():
+    for i in a.indices():  # the same solves, in other processes: the same numbers
         assert np.allclose(a.load(i)["r"], b.load(i)["r"], rtol=0, atol=1e-7)
-    assert cli.main(args[:-2] + ["--config", str(cfg), "--scene", "jelly", "--collider", "cube"]) == 2
+    bad = ["--scene", "jelly", "--variant", "small", "--collider", "cube", "--out", str(tmp_path / "x")]
+    assert cli.main(bad + ["--config", str(cfg), "--no-progress"]) == 2
+    assert "no collider 'cube'" in capsys.readouterr().err

@@ -60,6 +60,7 @@ def test_trimesh_body_matches_sdf_body():
     m_mesh = lattice_tet_mesh(ico, ([-R] * 3, [R] * 3), 0.01)
     assert m_mesh.volumes.sum() == pytest.approx(ico.volume, rel=0.03)
     assert np.all(m_mesh.volumes > 0)
+    assert lattice_tet_mesh(ico, None, 0.01).digest() == m_mesh.digest()  # bounds from the mesh
 
 
 def test_largest_piece_only():

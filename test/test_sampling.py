@@ -136,9 +136,8 @@ def test_rotation_fps_spreads_better_than_random():
 def test_depth_schedule_is_even_with_bounded_noise():
     d = S.depth_schedule(0.01, 5, 0.3, np.random.default_rng(0))
     even = 0.002 * np.arange(1, 6)
-    assert np.all(np.diff(d) > 0) and np.all(d > 0)
-    assert np.max(np.abs(d - even)) <= 0.15 * 0.002 + 1e-15
-    assert np.max(np.abs(d - even)) > 0
+    assert np.all(np.diff(d) > 0) and np.all(d > 0) and np.all(d <= even)
+    assert np.all(even - d <= 0.3 * 0.002) and np.max(even - d) > 0
     assert np.allclose(S.depth_schedule(0.01, 5, 0.0, np.random.default_rng(0)), even)
     with pytest.raises(ConfigError):
         S.depth_schedule(0.01, 5, 1.5, np.random.default_rng(0))

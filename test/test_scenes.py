@@ -106,6 +106,16 @@ def test_hand_small():
     assert isinstance(s.colliders["cube"], Box) and isinstance(s.colliders["sphere"], Sphere)
     # every bone owns some nodes
     assert np.all(np.asarray((sub.weights > 0.5).sum(axis=0)).ravel() > 0)
+    # flexion bends toward the palm (-z) and a moderate fist keeps every tet positive
+    from contact_deform.mesh import tet_signed_volumes
+    from contact_deform.subspace.skeleton import target_state
+
+    ang = {n: 0.0 for n in sk.dof_names}
+    ang.update({f"{f}_{j}_flex": 0.7 for f in FINGERS for j in ("mcp", "pip", "dip")})
+    x = sub.deform(target_state(sub, sk, ang))
+    tips = [HAND_BONES.index(f"{f}_dip") for f in FINGERS]
+    assert np.all(sk.fk(ang)[tips, 2, 3] < sk.rest_joints[tips, 2] - 0.01)
+    assert tet_signed_volumes(x, s.mesh.tets).min() > 0
 
 
 def test_hand_full_render_surface():

@@ -173,6 +173,11 @@ def test_handle_graph_symmetric_connected(box_weights):
     best = np.sort(np.stack([np.arange(H), O.argmax(1)], 1), axis=1)
     keys = {tuple(e) for e in E}
     assert all(tuple(e) in keys for e in best)
+    # disjoint supports (two separate groups) are still joined into one graph
+    Wd = sp.csr_matrix(np.kron(np.eye(2), np.array([[0.5, 0.5, 0.0], [0.0, 0.5, 0.5]])))
+    E2 = wm.handle_graph(Wd, k=2)
+    A2 = sp.coo_matrix((np.ones(len(E2)), (E2[:, 0], E2[:, 1])), shape=(6, 6))
+    assert csgraph.connected_components(A2, directed=False)[0] == 1
 
 
 # ---- skeleton --------------------------------------------------------------------------------
@@ -287,6 +292,9 @@ def test_skinning_weights_and_rigid_bones(bar):
         assert np.all(Wd[core, b] == 1.0)
     assert 0 < Wd[np.isclose(x, 1.0), 0].min() < 1  # blended at the joint
     sub = skeleton_subspace(bar, s, W)
+    assert sub.names == s.names and np.all(sub.kinds == FRAME) and sub.n_dof == 36
+    assert sub.edges.tolist() == [[0, 1], [1, 2]]
+    np.testing.assert_array_equal(sub.centres, s.rest_joints)
     assert np.abs(sub.deform(target_state(sub, s, np.zeros(5))) - bar.nodes).max() < 1e-14
     # one bone's rigid motion moves its rigidly skinned points rigidly (and exactly)
     th = np.array([0.0, 0.0, 0.8, 0.0, 0.0])

@@ -63,7 +63,7 @@ def rel_l2(pred, samples):
     return float(np.sqrt(num / den))
 
 
-FAST = dict(epochs=200, batch_size=1024, lr=1e-2, patience=50, progress=False)
+FAST = dict(epochs=100, batch_size=1024, lr=1e-2, patience=50, progress=False)
 
 
 @pytest.fixture(scope="module")

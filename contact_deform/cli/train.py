@@ -109,6 +109,7 @@ def main(argv=None) -> int:
             res = train_field(chosen, scene.mesh, scene.subspace, fcfg, tcfg)
             metrics = res.metrics
             ck_meta.update(metrics=metrics, reach=metrics["reach"],
+                           max_displacement=metrics["max_displacement"],
                            history=[{k: v for k, v in h.items()} for h in res.history[-5:]])
             save_checkpoint(out, res.model, res.model.config, res.normalisation, ck_meta)
     except ContactDeformError as e:

@@ -67,6 +67,69 @@ class ColliderStage:
     reach: float  # field reach about the collider origin [m]
     limit: float  # largest |r| allowed [m] (np.inf: none)
     cand: np.ndarray
+    W: object = None  # (p, H) csr weight rows of the candidates (fields only)
+
+
+class PointBasis:
+    """The subspace basis at points in a padded per-point layout (no scipy in the step).
+
+    cols: (k, L) int64 dofs touching each point (padded with n_dof, value 0)
+    vals: (k, 3, L) float64 dx_i/dq on those dofs; off: (k, 3) constant part
+    x_i = vals_i @ q[cols_i] + off_i
+    """
+
+    def __init__(self, cols: np.ndarray, vals: np.ndarray, off: np.ndarray, n_dof: int):
+        self.cols, self.vals, self.off, self.n_dof = cols, vals, off, n_dof
+
+    @classmethod
+    def from_csr(cls, B: sp.csr_matrix, offset: np.ndarray, block: int = 3) -> "PointBasis":
+        """From a (block k, d) csr basis (rows x0 y0 z0 x1 ..., or 9 rows of vec F per
+        element with block=9) and its (block k,) offset."""
+        C = sp.coo_matrix(B)
+        k, d = B.shape[0] // block, B.shape[1]
+        pt, a = C.row // block, C.row % block
+        key, inv = np.unique(pt.astype(np.int64) * d + C.col, return_inverse=True)
+        kp = key // d
+        start = np.searchsorted(kp, np.arange(k))
+        slot = np.arange(len(key)) - start[kp]
+        L = int(slot.max()) + 1 if len(slot) else 1
+        cols = np.full((k, L), d, np.int64)
+        cols[kp, slot] = key % d
+        vals = np.zeros((k, block, L))
+        np.add.at(vals, (pt, a, slot[inv.ravel()]), C.data)
+        return cls(cols, vals, np.asarray(offset, float).reshape(k, block), d)
+
+    def take(self, idx: np.ndarray) -> "PointBasis":
+        return PointBasis(self.cols[idx], self.vals[idx], self.off[idx], self.n_dof)
+
+    def apply(self, q: np.ndarray) -> np.ndarray:
+        """(p, block) x = B q + o."""
+        qe = np.append(q, 0.0)
+        return np.einsum("pal,pl->pa", self.vals, qe[self.cols]) + self.off
+
+    def grad(self, v: np.ndarray) -> np.ndarray:
+        """(d,) B^T v for v (p, block)."""
+        w = np.einsum("pal,pa->pl", self.vals, v)
+        return np.bincount(self.cols.ravel(), weights=w.ravel(), minlength=self.n_dof + 1)[:-1]
+
+    def gram(self, rows: np.ndarray, m: np.ndarray) -> np.ndarray:
+        """(d, d) sum_j (B_rj^T m_j)(B_rj^T m_j)^T for rows r (p,) and m (p, block, R):
+        the Gauss-Newton Hessian of rank-R terms, one dense GEMM (syrk) over the p rows."""
+        p, R = len(rows), m.shape[2]
+        if p * R == 0:
+            return np.zeros((self.n_dof, self.n_dof))
+        g = np.einsum("pal,par->prl", self.vals[rows], m).reshape(p * R, -1)  # (pR, L)
+        G = np.zeros((p * R, self.n_dof + 1))
+        G[np.arange(p * R)[:, None], np.repeat(self.cols[rows], R, axis=0)] = g
+        G = G[:, :-1]
+        return G.T @ G
+
+    def dense(self) -> np.ndarray:
+        """(k, block, d) the basis as a dense array (for small k)."""
+        k, b, L = self.vals.shape
+        D = np.zeros((k, b, self.n_dof + 1))
+        D[np.arange(k)[:, None, None], np.arange(b)[None, :, None], self.cols[:, None, :]] = self.vals
+        return D[:, :, :-1]
 
 
 class RadialField:
@@ -99,16 +162,17 @@ class RadialField:
 class SurfaceContact:
     """Contact energy on a subset A of the render points, for one substep.
 
-    B_A: (3|A|, d) csr basis rows of the active points; o_A (3|A|,); W_A (|A|, H) csr weights;
-    areas (|A|,) [m^2] lumped vertex areas; stages: colliders in reach (positions into A).
+    basis: PointBasis of the active points A; areas (|A|,) [m^2] lumped vertex areas;
+    stages: colliders in reach (``cand`` positions into A, ``W`` their weight rows).
     """
 
-    def __init__(self, B_A: sp.csr_matrix, o_A: np.ndarray, W_A, areas: np.ndarray,
-                 stages: list[ColliderStage], stiffness: float, taper_width: float):
-        self.B = B_A
-        self.BT = B_A.T.tocsr()
-        self.o = o_A
-        self.W = W_A
+    def __init__(self, basis: PointBasis, areas: np.ndarray,
+                 stages: list[ColliderStage], stiffness: float, taper_width: float,
+                 linearised: bool = False, hessian_rows: int = 0):
+        self.basis = basis
+        self.linearised = linearised  # field evaluated once per substep, then linearised
+        self.hessian_rows = hessian_rows  # > 0: GN Hessian from at most this many rows
+        self._lin = None
         self.k_a = stiffness * areas  # (|A|,) [N/m]
         self.stages = stages
         self.taper_width = taper_width
@@ -116,8 +180,25 @@ class SurfaceContact:
         self.last = None
 
     def displaced(self, q: np.ndarray, grad: bool):
-        """x (|A|, 3) world, J (|A|, 3, 3) dx/dx_s (None unless grad), max |u| [m]."""
-        xs = (self.B @ q + self.o).reshape(-1, 3)
+        """x (|A|, 3) world, J (|A|, 3, 3) dx/dx_s (None unless grad), max |u| [m].
+
+        ``linearised``: the field is evaluated (with its Jacobian) at the first state asked
+        for in this substep, q0, and x = x(q0) + J0 (x_s(q) - x_s(q0)) afterwards: one field
+        evaluation per substep; the Newton solve minimises this consistent energy."""
+        if not self.linearised:
+            return self._exact(q, grad)
+        xs = self.basis.apply(q)
+        if self._lin is None:
+            x0, J0, _ = self._exact(q, True, xs)
+            self._lin = (xs, x0, J0)
+        xs0, x0, J0 = self._lin
+        x = x0 + np.einsum("pij,pj->pi", J0, xs - xs0)
+        du = x - xs
+        umax = float(np.sqrt(np.max(np.einsum("ij,ij->i", du, du)))) if len(du) else 0.0
+        return x, J0, umax
+
+    def _exact(self, q: np.ndarray, grad: bool, xs: np.ndarray | None = None):
+        xs = self.basis.apply(q) if xs is None else xs
         x = xs.copy()
         J = np.broadcast_to(np.eye(3), (len(xs), 3, 3)).copy() if grad else None
         umax = 0.0
@@ -132,9 +213,11 @@ class SurfaceContact:
             live = s > 0
             if not live.any():
                 continue
+            # every candidate is evaluated (its weight rows were sliced once per substep);
+            # outside the reach the taper is exactly zero
+            r, drdz = st.field.evaluate(zc, st.W, grad=grad)
+            r, drdz = r[live], (drdz[live] if grad else None)
             idx = st.cand[live]
-            z = zc[live]
-            r, drdz = st.field.evaluate(z, self.W[idx], grad=grad)
             nf += len(idx)
             rn = np.linalg.norm(r, axis=1)
             over = rn > st.limit
@@ -162,7 +245,7 @@ class SurfaceContact:
         x, J, umax = self.displaced(q, grad)
         E = 0.0
         gx = np.zeros_like(x) if grad else None
-        hx = np.zeros((len(x), 3, 3)) if grad else None
+        hit_rows, hit_n, hit_k = [], [], []
         for st in self.stages:
             xc = x[st.cand]
             phi, n = st.collider.sdf_world(st.pose, xc)
@@ -173,24 +256,26 @@ class SurfaceContact:
                 hit = pen < 0
                 ih = st.cand[hit]
                 gx[ih] += (ka[hit] * pen[hit])[:, None] * n[hit]
-                hx[ih] += ka[hit, None, None] * n[hit, :, None] * n[hit, None, :]
+                hit_rows.append(ih)
+                hit_n.append(n[hit])
+                hit_k.append(ka[hit])
         self.last = (x, umax)
         if not grad:
             return E
         gs = np.einsum("pji,pj->pi", J, gx)  # J^T g_x
-        g = self.BT @ gs.ravel()
-        act = np.flatnonzero(np.abs(hx).sum(axis=(1, 2)) > 0)
-        d = self.B.shape[1]
-        if len(act) == 0:
+        g = self.basis.grad(gs)
+        if not hit_rows:
+            d = self.basis.n_dof
             return E, g, np.zeros((d, d))
-        Ja = J[act]
-        Hs = np.einsum("pki,pkl,plj->pij", Ja, hx[act], Ja)
-        rows = (3 * act[:, None] + np.arange(3)).ravel()
-        Bp = self.B[rows]
-        blk = sp.bsr_matrix((Hs, np.arange(len(act)), np.arange(len(act) + 1)),
-                            shape=(3 * len(act), 3 * len(act)))
-        H = (Bp.T @ (blk @ Bp)).toarray()
-        return E, g, H
+        rows, nn, kk = np.concatenate(hit_rows), np.concatenate(hit_n), np.concatenate(hit_k)
+        if self.hessian_rows and len(rows) > self.hessian_rows:
+            # an inexact Newton matrix: evenly strided rows, rescaled (the gradient stays exact)
+            sel = np.linspace(0, len(rows) - 1, self.hessian_rows).astype(np.int64)
+            kk = kk[sel] * (kk.sum() / kk[sel].sum())
+            rows, nn = rows[sel], nn[sel]
+        # Gauss-Newton: each penetrating (point, collider) is rank one, k a (J^T n)(J^T n)^T
+        m = np.einsum("pji,pj->pi", J[rows], nn) * np.sqrt(kk)[:, None]
+        return E, g, self.basis.gram(rows, m[:, :, None])
 
     def report(self, names: list[str]) -> dict[str, ContactInfo]:
         """Per-collider ContactInfo at the last evaluated state."""

@@ -152,9 +152,9 @@ class ReducedElastic:
         self.f0 = S @ subspace.offset  # (9c,)
         self.GT = self.G.T.tocsr()  # (d, 9c)
         self.wvol = self.model.wvol  # (c,) weight x rest volume [m^3]
-        c = len(self.wvol)
-        self._bd_indices = np.arange(c, dtype=np.int32)
-        self._bd_indptr = np.arange(c + 1, dtype=np.int32)
+        from .contact import PointBasis
+
+        self.Gd = PointBasis.from_csr(self.G, self.f0, block=9).dense()  # (c, 9, d) dense G
 
     @classmethod
     def with_cubature(cls, mesh: TetMesh, material: Material, subspace: LinearSubspace,
@@ -192,7 +192,7 @@ class ReducedElastic:
         """(E, g (d,), H (d, d) dense)."""
         psi, P, H9 = self.model.law.terms(self.deformation_gradients(q), project=project)
         g = self.GT @ (self.wvol[:, None] * P.reshape(-1, 9)).ravel()
-        Bd = sp.bsr_matrix((H9 * self.wvol[:, None, None], self._bd_indices, self._bd_indptr),
-                           shape=(self.G.shape[0], self.G.shape[0]))
-        H = (self.GT @ (Bd @ self.G)).toarray()
+        # H = sum_e G_e^T (w V dPdF)_e G_e as one GEMM (dense: the subspace couples widely)
+        Gd = self.Gd
+        H = Gd.reshape(-1, Gd.shape[2]).T @ ((H9 * self.wvol[:, None, None]) @ Gd).reshape(-1, Gd.shape[2])
         return float(self.wvol @ psi), g, H

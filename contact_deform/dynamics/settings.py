@@ -26,6 +26,8 @@ class SimConfig:
     kinematic_bones: bool = False
     bone_spring_frequency: float = 30.0
     tether_frequency: float = 0.0
+    field_linearised: bool = True
+    contact_hessian_rows: int = 256
     culling: bool = True
     reach: float = 0.02
     reach_margin: float = 0.01

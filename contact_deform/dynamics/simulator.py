@@ -30,7 +30,7 @@ import scipy.sparse as sp
 from ..errors import ConfigError, SceneError
 from ..geometry import Pose, axis_angle_to_matrix, matrix_to_axis_angle
 from ..subspace.base import FRAME
-from .contact import ColliderStage, ContactInfo, RadialField, SurfaceContact
+from .contact import ColliderStage, ContactInfo, PointBasis, RadialField, SurfaceContact
 from .reduced import ReducedElastic
 from .settings import SimConfig
 
@@ -119,6 +119,7 @@ class Simulator:
         self.B_surf = (Ek @ B).tocsr()  # (3k, d)
         self.o_surf = Ek @ sub.offset  # (3k,)
         self.W_surf = sp.csr_matrix(scene.render_weights())  # (k, H) Eq. 4 weights
+        self.point_basis = PointBasis.from_csr(self.B_surf, self.o_surf)
         self.surface_faces = np.asarray(surf.faces)
         self.rest_vertices = (self.B_surf @ self.q_rest + self.o_surf).reshape(-1, 3)
         self.areas = _vertex_areas(self.rest_vertices, self.surface_faces)  # (k,) [m^2]
@@ -310,10 +311,12 @@ class Simulator:
             return None
         active = np.unique(np.concatenate(cands))
         for st in stages:
+            if st.field is not None:
+                st.W = self.W_surf[st.cand]
             st.cand = np.searchsorted(active, st.cand)
-        rows = (3 * active[:, None] + np.arange(3)).ravel()
-        sc = SurfaceContact(self.B_surf[rows], self.o_surf[rows], self.W_surf[active],
-                            self.areas[active], stages, cfg.contact_stiffness, cfg.taper_width)
+        sc = SurfaceContact(self.point_basis.take(active), self.areas[active], stages,
+                            cfg.contact_stiffness, cfg.taper_width,
+                            linearised=cfg.field_linearised, hessian_rows=cfg.contact_hessian_rows)
         sc.active = active
         return sc
 

@@ -65,8 +65,10 @@ class StableNeoHookean:
         self.mu = float(mu)
         self.lam_ = float(lam) + float(mu)  # lam' (see module docstring)
 
-    def terms(self, F: np.ndarray, project: bool = False, hessian: bool = True):
-        """psi (m,) [J/m^3], P (m, 3, 3) [Pa], dPdF (m, 9, 9) (None if not ``hessian``)."""
+    def terms(self, F: np.ndarray, project=False, hessian: bool = True):
+        """psi (m,) [J/m^3], P (m, 3, 3) [Pa], dPdF (m, 9, 9) (None if not ``hessian``).
+        project: False (exact Hessian), True / "clamp" (PSD by clamping eigenvalues at 0),
+        "abs" (absolute eigenvalues)."""
         mu, lm = self.mu, self.lam_
         J = np.linalg.det(F)
         G = cofactor(F)
@@ -77,14 +79,16 @@ class StableNeoHookean:
         if not hessian:
             return psi, P, None
         if project:
-            return psi, P, self._projected_hessian(F, c)
+            return psi, P, self._projected_hessian(F, c, "abs" if project == "abs" else "clamp")
         g = G.reshape(-1, 9)
         HJ = np.einsum("ace,bdf,mef->mabcd", _EPS3, _EPS3, F).reshape(-1, 9, 9)
         H = mu * np.eye(9) + lm * g[:, :, None] * g[:, None, :] + c[:, None, None] * HJ
         return psi, P, H
 
-    def _projected_hessian(self, F: np.ndarray, c: np.ndarray) -> np.ndarray:
-        """(m, 9, 9) sum_i max(lambda_i, 0) q_i q_i^T over the 9 analytic eigenpairs."""
+    def _projected_hessian(self, F: np.ndarray, c: np.ndarray, mode: str = "clamp") -> np.ndarray:
+        """(m, 9, 9) sum_i f(lambda_i) q_i q_i^T over the 9 analytic eigenpairs, with
+        f = max(., 0) ("clamp") or |.| ("abs": absolute eigenvalue filtering, Chen et al.
+        2024, often fewer Newton iterations under compression)."""
         mu, lm = self.mu, self.lam_
         m = len(F)
         U, s, Vt = _signed_svd(F)
@@ -103,7 +107,10 @@ class StableNeoHookean:
         lam[:, :3] = ls
         lam[:, 3:6] = mu + c[:, None] * s
         lam[:, 6:9] = mu - c[:, None] * s
-        np.maximum(lam, 0.0, out=lam)
+        if mode == "abs":
+            np.abs(lam, out=lam)
+        else:
+            np.maximum(lam, 0.0, out=lam)
         modes = np.zeros((m, 9, 3, 3))
         idx = np.arange(3)
         modes[:, :3, idx, idx] = es.transpose(0, 2, 1)  # mode k = diag(es[:, :, k])

@@ -45,6 +45,9 @@ from .pcg import (BlockJacobiPreconditioner, LUPreconditioner, NullSpaceProjecto
                   SchurPreconditioner, factor_spd, projected_pcg)
 
 
+_PROJECT = {"clamp": True, "abs": "abs", "none": False}
+
+
 @dataclass
 class SolverSettings:
     """Newton / line-search / CG / contact settings (see the module docstring)."""
@@ -56,6 +59,7 @@ class SolverSettings:
     cg_rtol: float = 1e-3  # inexact Newton: relative CG residual (also capped below)
     cg_max_iterations: int = 300
     preconditioner: str = "schur"  # schur | lu | jacobi (null-space PCG)
+    projection: str = "clamp"  # element Hessian PSD filter: clamp | abs (elastic.py)
     precond_shift: float = 1e-8  # relative diagonal shift of factored Hessians (rigid modes)
     refactor_cg_iterations: int = 0  # reuse the preconditioner while the last CG took at
     #                                   most this many iterations (0: refactor every time)
@@ -166,7 +170,7 @@ class ContactProblem:
         f_scale): f_scale = sum of nodal |contact force| + sum of nodal |elastic force| on the
         free dofs (the force magnitude the convergence criterion is relative to)."""
         x = self.positions(d)
-        Ee, ge, data = self.elastic.energy_gradient_hessian(x, project=True)
+        Ee, ge, data = self.elastic.energy_gradient_hessian(x, project=_PROJECT[self.settings.projection])
         Ec, gc, Hc, pen = self.contact.all_terms(x[self.contact_nodes])
         ge_free = np.zeros(3 * self.n)
         ge_free[self.free] = ge[self.free]

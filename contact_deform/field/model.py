@@ -148,6 +148,7 @@ class FieldRuntime:
         self.scene_digest = meta.get("scene_digest")
         self.collider_name = meta.get("collider")
         self.reach = meta.get("reach")  # |z| beyond which training targets were ~0 [m]
+        self.max_displacement = meta.get("max_displacement")  # largest training |r| [m]
         self.dtype = dtype
         nrm = model.normalisation()
         g = {k: v.detach().cpu().double().numpy() for k, v in model.state_dict().items()}

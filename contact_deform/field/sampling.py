@@ -228,13 +228,14 @@ def select_rotations(n: int, rng: np.random.Generator, candidates: int = 2000,
 
 # ---- depths -----------------------------------------------------------------------------------
 def depth_schedule(max_depth: float, m: int, noise: float, rng: np.random.Generator) -> np.ndarray:
-    """(m,) increasing depths [m]: evenly spaced (k / m) max_depth, k = 1..m, each moved by
-    uniform noise of +-noise/2 of the spacing (noise in [0, 1) keeps them ordered and > 0)."""
+    """(m,) increasing depths [m] in (0, max_depth]: evenly spaced (k / m) max_depth,
+    k = 1..m, each moved shallower by uniform noise in [0, noise) of the spacing (so the
+    maximum is never exceeded: a sphere's max depth may be its radius)."""
     if m < 1 or max_depth <= 0 or not 0 <= noise < 1:
         raise ConfigError(f"depth schedule: expected m >= 1, max_depth > 0, 0 <= noise < 1; "
                           f"found m={m}, max_depth={max_depth}, noise={noise}")
     h = max_depth / m
-    return h * np.arange(1, m + 1) + h * noise * (rng.random(m) - 0.5)
+    return h * np.arange(1, m + 1) - h * noise * rng.random(m)
 
 
 # ---- collider placement ---------------------------------------------------------------------

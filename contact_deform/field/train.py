@@ -26,7 +26,7 @@ from .model import ContactField, FieldConfig
 class TrainConfig:
     epochs: int = 300
     batch_size: int = 4096  # points per step (nodes + 2 x edges)
-    lr: float = 3e-3
+    lr: float = 1e-2
     lr_final: float = 1e-4  # cosine decay to this over the epochs
     edge_weight: float = 1.0  # weight of the surface-edge difference term (Sec. 4.1)
     edge_fraction: float = 0.25  # share of each batch spent on edge pairs
@@ -78,7 +78,8 @@ class FieldData:
     edges_a: Points
     edges_b: Points
     groups: np.ndarray
-    reach: float
+    reach: float  # largest |z| of a near-contact node [m] (the field's support)
+    max_displacement: float = 0.0  # largest target |r| [m]
     n_samples: int = 0
 
 
@@ -90,7 +91,7 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig) -> FieldData:
     n = mesh.n_nodes
     rels, groups, cfgs, locs = [], [], [], []
     nd, ea, eb = [], [], []
-    reach_r, reach_z = [], []
+    reach_z, rmax = [], 0.0
     for s, smp in enumerate(samples):
         r = np.asarray(smp["r"], np.float64)
         if r.shape != (n, 3):
@@ -101,6 +102,7 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig) -> FieldData:
         cfgs.append(int(smp["config_index"]))
         locs.append(int(smp["contact_node"]))
         mag = np.linalg.norm(r, axis=1)
+        rmax = max(rmax, float(mag.max()))
         near = mag > cfg.near_threshold * max(mag.max(), 1e-12)
         keep = near | (rng.random(n) < cfg.far_fraction)
         idx = np.flatnonzero(keep)
@@ -121,7 +123,7 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig) -> FieldData:
     groups = cfgs if len(np.unique(cfgs)) > 1 else locs
     W = subspace.weights.toarray()
     return FieldData(np.stack(rels), W, cat(nd), cat(ea), cat(eb), groups,
-                     float(max(reach_z) if reach_z else 0.0), len(rels))
+                     float(max(reach_z) if reach_z else 0.0), rmax, len(rels))
 
 
 def split_groups(groups: np.ndarray, fraction: float, seed: int) -> np.ndarray:
@@ -275,6 +277,7 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
                "val": evaluate_split(model, Tva, cfg.edge_weight) if Tva is not None else None,
                "n_samples": data.n_samples, "n_train_samples": int(tr_s.sum()),
                "n_val_samples": int(val_s.sum()), "n_points": int(Ttr.n_nodes),
-               "n_edges": int(Ttr.n_edges), "reach": data.reach, "device": str(dev),
+               "n_edges": int(Ttr.n_edges), "reach": data.reach,
+               "max_displacement": data.max_displacement, "device": str(dev),
                "seconds": time.perf_counter() - t0}
     return TrainResult(model.cpu(), norm, history, metrics)

@@ -232,7 +232,8 @@ class NodeCore:
         return int(k * rate / R) != int((k - 1) * rate / R)
 
     def step(self, now_ns: int) -> list[tuple[str, bytes]]:
-        """One simulation step; returns the (topic, CDR) outputs due, stamped in sim time."""
+        """One simulation step; returns the (topic, CDR) outputs due, stamped with the sim time
+        of the new state, t0 + steps dt (t0 = now_ns of the first step)."""
         if self.t0_ns is None:
             self.t0_ns = now_ns
             self._window = (now_ns, 0)

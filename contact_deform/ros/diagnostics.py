@@ -16,6 +16,12 @@ def diagnostic_array(sec: int, nsec: int, statuses: list[tuple[int, str, str, di
                      hardware_id: str = "", frame_id: str = "") -> bytes:
     """statuses: (level, name, message, {key: value}) each; values are written as text."""
     w = CdrWriter()
+    write_diagnostic_array(w, sec, nsec, statuses, hardware_id, frame_id)
+    return w.getvalue()
+
+
+def write_diagnostic_array(w: CdrWriter, sec: int, nsec: int, statuses, hardware_id: str = "",
+                           frame_id: str = "") -> None:
     w.header(sec, nsec, frame_id)
     w.u32(len(statuses))
     for level, name, message, values in statuses:
@@ -27,4 +33,3 @@ def diagnostic_array(sec: int, nsec: int, statuses: list[tuple[int, str, str, di
         for k, v in values.items():
             w.string(str(k))
             w.string(_text(v))
-    return w.getvalue()

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import axis_angle_to_matrix, matrix_to_quat
+from .cdr import CdrWriter
 
 
 @dataclass(frozen=True)
@@ -85,6 +86,58 @@ def scene_joint_names(scene: str) -> list[str]:
 
     spec = load_specs()[scene]
     return [d["name"] for b in (spec.skeleton or []) for d in b.get("dofs", [])]
+
+
+def pose_stamped_cdr(t_ns: int, frame_id: str, pos, quat) -> bytes:
+    """geometry_msgs/PoseStamped CDR (no rclpy)."""
+    w = CdrWriter()
+    w.header(t_ns // 1_000_000_000, t_ns % 1_000_000_000, frame_id)
+    w.f64s(*map(float, pos), *map(float, quat))
+    return w.getvalue()
+
+
+def joint_state_cdr(t_ns: int, names: list[str], positions) -> bytes:
+    """sensor_msgs/JointState CDR with positions only (no rclpy)."""
+    w = CdrWriter()
+    w.header(t_ns // 1_000_000_000, t_ns % 1_000_000_000, "")
+    w.u32(len(names))
+    for n in names:
+        w.string(n)
+    w.seq(np.asarray(positions, float), "<f8", 8)
+    w.u32(0)
+    w.u32(0)
+    return w.getvalue()
+
+
+def write_input_bag(path: str, scene: str, colliders: list[str], duration: float,
+                    rate: float = 200.0, joint_rate: float = 50.0, t0_ns: int = 10**18,
+                    frame_id: str = "world", joints: list[str] | None = None) -> int:
+    """The driver's inputs for ``duration`` seconds written straight into a bag (no DDS).
+
+    Returns the number of messages. Topics as NodeConfig(colliders=...) names them.
+    """
+    from .bag import BagWriter
+    from .core import JOINT_TYPE, POSE_TYPE, QOS_RECORD
+    from .params import NodeConfig
+
+    cfg = NodeConfig(scene=scene, colliders=list(colliders), frame_id=frame_id)
+    topics = cfg.collider_topics()
+    joints = scene_joint_names(scene) if joints is None else joints
+    every = max(1, int(round(rate / joint_rate)))
+    with BagWriter(path) as bag:
+        for t in topics.values():
+            bag.add_topic(t, POSE_TYPE, QOS_RECORD["sensor"])
+        if joints:
+            bag.add_topic(cfg.joint_states_topic, JOINT_TYPE, QOS_RECORD["sensor"])
+        for k in range(int(duration * rate) + 1):
+            t_ns = t0_ns + int(round(k * 1e9 / rate))
+            for n, topic in topics.items():
+                p, q = collider_pose(scene, n, k / rate)
+                bag.write(topic, pose_stamped_cdr(t_ns, frame_id, p, q), t_ns)
+            if joints and k % every == 0:
+                bag.write(cfg.joint_states_topic,
+                          joint_state_cdr(t_ns, joints, joint_positions(joints, k / rate)), t_ns)
+        return bag.message_count
 
 
 def main(argv: list[str] | None = None) -> int:

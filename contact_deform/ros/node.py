@@ -17,7 +17,6 @@ a wall-clock timer at sim_rate with a fixed dt; stamps are simulation time (core
 from __future__ import annotations
 
 import sys
-import time
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor

@@ -4,7 +4,8 @@
 
 The recorded PoseStamped / JointState inputs (the topics the params name) drive NodeCore on
 a simulated clock: step k happens at t0 + k dt (t0 the first input's log time) after every
-input logged up to then; outputs are stamped and logged at the step time. Wall-clock figures
+input logged up to then; its outputs are stamped and logged at t0 + (k + 1) dt, the time of
+the state they show. Wall-clock figures
 are left out of the outputs, so the same input bag gives a byte-identical output bag.
 """
 from __future__ import annotations
@@ -54,11 +55,15 @@ def process(src: str, dst: str, cfg: NodeConfig, sim=None, log=None) -> dict:
                     core.on_joint_state(m.data, m.log_time)
                 i += 1
             core.t0_ns = t0 if core.t0_ns is None else core.t0_ns
-            for topic, data in core.step(t):
+            outs = core.step(t)
+            t_out = core.stamp_ns()  # the state's time: after the step
+            for topic, data in outs:
                 if topic == cfg.topic("mesh/marker") and not cfg.record_marker:
                     continue
-                out.write(topic, data, t)
+                out.write(topic, data, t_out)
             k += 1
+        for m in msgs[i:]:  # inputs after the last step: kept, so the output holds every input
+            out.write(m.topic, m.data, m.log_time, m.publish_time)
         counts = out.topic_counts()
     s = core.summary()
     s["recorded"] = counts

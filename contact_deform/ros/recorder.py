@@ -17,10 +17,11 @@ from .bag import BagWriter
 
 class Recorder:
     def __init__(self, path: str, *, compression: str = "none", max_messages: int = 2048,
-                 max_bytes: int = 256 << 20, flush_period: float = 1.0) -> None:
+                 max_bytes: int = 256 << 20, flush_period: float = 1.0,
+                 overwrite: bool = False) -> None:
         """Opens the bag now (BagError / OSError if it cannot be created)."""
         self.path = path
-        self._bag = BagWriter(path, compression=compression)
+        self._bag = BagWriter(path, compression=compression, overwrite=overwrite)
         self._q: queue.Queue = queue.Queue()
         self._max_messages, self._max_bytes = max_messages, max_bytes
         self._queued_bytes = 0

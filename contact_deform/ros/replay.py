@@ -6,7 +6,7 @@ Inputs are the PoseStamped and JointState topics (or ``--topics``). Messages go 
 recorded CDR bytes on publishers with the recorded QoS; the header stamp is rewritten to the
 send time unless --keep-stamps (so a node's stamp checks see a live stream, also when
 looping). Timing: each message is sent at t_start + (log_time - first log_time) / rate, by
-sleeping to 1 ms before and spinning the rest. A damaged bag: everything before the damage
+sleeping to 3 ms before and spinning the rest. A damaged bag: everything before the damage
 is replayed, then a clear error and exit status 2.
 """
 from __future__ import annotations
@@ -21,6 +21,7 @@ import numpy as np
 from ..errors import BagError
 from .bag import BagMessage, read_messages, read_topics
 
+SPIN_NS = 3_000_000  # sleep until this long before a send, then spin (sleep wakes late on load)
 INPUT_TYPES = ("geometry_msgs/msg/PoseStamped", "sensor_msgs/msg/JointState")
 
 
@@ -92,8 +93,8 @@ class Replayer:
                 left = due - time.perf_counter_ns()
                 if left <= 0:
                     break
-                if left > 1_500_000:
-                    time.sleep((left - 1_000_000) * 1e-9)
+                if left > SPIN_NS + 500_000:
+                    time.sleep((left - SPIN_NS) * 1e-9)
             sent = time.perf_counter_ns()
             data = m.data if keep_stamps or m.type_name not in INPUT_TYPES else \
                 restamp(m.data, clock.now().nanoseconds)

@@ -14,10 +14,14 @@ three cheap, vectorised steps:
    w_h(X) = m_h(X) exp(lam . (c_h - X)) / Z, with lam (3,) per point solved by a
    damped Newton iteration on the convex dual. The result is positive, keeps the
    prior's support (sparsity), is a partition of unity, and reproduces X exactly
-   wherever X lies in the convex hull of its support's handles; at a handle node the
-   prior is already exact (lam = 0). Outside every such hull no non-negative weights
-   can be linearly precise: there the iteration moves X's reproduction to (near) the
-   closest point of the hull, and `linear_precision_error` reports what is left.
+   (to 1e-12 x diameter) wherever X lies in the convex hull of the handles: a point
+   whose pruned support is too narrow retries with every handle in the prior, a
+   point on the hull's boundary is restricted to the handles on that face / edge.
+   At a handle node the prior is already exact (lam = 0). Outside the hull no
+   non-negative weights can be linearly precise: there a relaxed solve (a small
+   |lam|^2 penalty) brings the reproduction close to the hull, and
+   `linear_precision_error` reports what is left. Choose handles whose hull covers
+   the body (e.g. include extreme surface nodes) where this matters.
 
 Skinning weights for a skeleton are the same biharmonic interpolation with whole rigid
 regions (the core of each bone segment) as Dirichlet sets.
@@ -97,64 +101,74 @@ def _bound_prune(W: np.ndarray, prune: float) -> np.ndarray:
     return W / W.sum(axis=1, keepdims=True)
 
 
-def _maxent(prior: np.ndarray, D: np.ndarray, iters: int | np.ndarray = 150,
-            tol: float = 1e-13, lam_max: float = 1e3) -> np.ndarray:
+def _maxent(prior: np.ndarray, D: np.ndarray, iters: int = 150, tol: float = 1e-13,
+            lam_max: float = 1e3, reg: float = 0.0, trust: float = 4.0) -> np.ndarray:
     """Prior-weighted max-entropy weights (Hormann & Sukumar 2008), vectorised over points.
 
     prior: (k, H) non-negative prior weights m_h(X_i), rows sum to one
     D:     (k, H, 3) (c_h - X_i) / scale (dimensionless); zero rows are unconstrained
-    iters: Newton iterations, scalar or (k,) per point
-    Returns (k, H) w = m exp(lam . D) / Z minimising KL(w || m) s.t. sum_h w_h D_h = 0.
+    reg:   > 0 relaxes the constraint (for points outside the hull, where F is unbounded
+           below): minimise F + reg/2 |lam|^2, whose residual -> the distance to the hull
+    Returns (k, H) w = m exp(lam . D) / Z; with reg = 0 the minimiser of KL(w || m) s.t.
+    sum_h w_h D_h = 0, by damped Newton on the convex dual F = log sum_h m_h e^(lam . D_h).
     """
     k = len(prior)
     lam = np.zeros((k, 3))
     logm = np.where(prior > 0, np.log(np.where(prior > 0, prior, 1.0)), -np.inf)
 
-    w, F = _softmax_F(lam, logm, D)
-    active = np.ones(k, bool)
-    cap = np.broadcast_to(np.asarray(iters), (k,))
-    for it in range(int(cap.max()) if k else 0):
-        active &= cap > it
-        g = _mean_dir(w, D)  # dF/dlam = reproduction residual
+    def objective(lam_, logm_, D_):
+        w_, F_ = _softmax_F(lam_, logm_, D_)
+        return w_, F_ + 0.5 * reg * np.einsum("id,id->i", lam_, lam_)
+
+    w_out = np.empty_like(prior)
+    idx = np.arange(k)  # working set: rows still iterating (compacted, no fancy indexing)
+    w, F = objective(lam, logm, D)
+    for _ in range(iters):
+        g = _mean_dir(w, D) + reg * lam  # dF/dlam (reg = 0: the reproduction residual)
         gn = np.linalg.norm(g, axis=1)
-        active &= gn > tol
-        if not active.any():
+        act = gn > tol
+        if not act.all():  # retire converged rows
+            w_out[idx[~act]] = w[~act]
+            idx, lam, w, F, D, logm, g, gn = (a[act] for a in (idx, lam, w, F, D, logm, g, gn))
+        if not len(idx):
             break
-        ia = np.flatnonzero(active)
-        wa, Da, ga = w[ia], D[ia], g[ia]
-        Hs = np.matmul(np.transpose(wa[:, :, None] * Da, (0, 2, 1)), Da) \
-            - ga[:, :, None] * ga[:, None, :]
-        Hs += 1e-12 * np.eye(3)  # degenerate (flat) supports
-        step = -np.linalg.solve(Hs, ga[:, :, None])[:, :, 0]
+        r = g - reg * lam
+        Hs = np.matmul(np.transpose(w[:, :, None] * D, (0, 2, 1)), D) - r[:, :, None] * r[:, None, :]
+        Hs += (reg + 1e-12) * np.eye(3)  # 1e-12: degenerate (flat) supports
+        step = -np.linalg.solve(Hs, g[:, :, None])[:, :, 0]
         sn = np.linalg.norm(step, axis=1, keepdims=True)  # trust region: weights change by
-        step = np.where(sn > 4.0, step * 4.0 / sn, step)  # at most ~e^8 per iteration
-        # backtracking (Armijo) on the points still failing; |lam| bounded (X outside the
-        # support's hull: F is unbounded below and lam -> inf, we stop at lam_max)
-        lam_try = lam[ia] + step
-        nrm = np.linalg.norm(lam_try, axis=1, keepdims=True)
-        lam_try = np.where(nrm > lam_max, lam_try * lam_max / nrm, lam_try)
-        delta = lam_try - lam[ia]
-        alpha = np.ones(len(ia))
-        done = np.zeros(len(ia), bool)
-        pend = np.arange(len(ia))
+        step = np.where(sn > trust, step * trust / np.maximum(sn, 1e-300), step)  # <= e^(2 trust)
+        # backtracking (Armijo); |lam| bounded (X outside the support's hull: F is unbounded
+        # below and lam -> inf, we stop at lam_max)
+        lam_try = lam + step
+        if np.isfinite(lam_max):
+            nrm = np.linalg.norm(lam_try, axis=1, keepdims=True)
+            lam_try = np.where(nrm > lam_max, lam_try * lam_max / np.maximum(nrm, 1e-300), lam_try)
+        delta = lam_try - lam
+        alpha = np.ones(len(idx))
+        done = np.zeros(len(idx), bool)
+        pend = np.arange(len(idx))
         while len(pend):
-            w_new, F_new = _softmax_F(lam_try[pend], logm[ia[pend]], Da[pend])
-            ok = F_new <= F[ia[pend]] + 1e-4 * np.einsum(
-                "id,id->i", ga[pend], lam_try[pend] - lam[ia[pend]])
-            # near the optimum F stops resolving (round-off): accept a smaller residual too
-            ok |= np.linalg.norm(_mean_dir(w_new, Da[pend]), axis=1) < 0.5 * gn[ia[pend]]
+            w_new, F_new = objective(lam_try[pend], logm[pend], D[pend])
+            ok = F_new <= F[pend] + 1e-4 * np.einsum("id,id->i", g[pend], lam_try[pend] - lam[pend])
+            # near the optimum F stops resolving (round-off): accept a smaller gradient too
+            g_new = _mean_dir(w_new, D[pend]) + reg * lam_try[pend]
+            ok |= np.linalg.norm(g_new, axis=1) < 0.5 * gn[pend]
             acc = pend[ok]
-            lam[ia[acc]], w[ia[acc]], F[ia[acc]] = lam_try[acc], w_new[ok], F_new[ok]
+            lam[acc], w[acc], F[acc] = lam_try[acc], w_new[ok], F_new[ok]
             done[acc] = True
             pend = pend[~ok]
             alpha[pend] *= 0.5
-            stalled = alpha[pend] < 1e-10
-            pend = pend[~stalled]
-            lam_try[pend] = lam[ia[pend]] + alpha[pend, None] * delta[pend]
-        # stop: no decrease even at tiny steps, or lam at its bound (outside the hull)
-        active[ia[~done]] = False
-        active[ia] &= np.linalg.norm(lam[ia], axis=1) < lam_max * (1 - 1e-9)
-    return w
+            pend = pend[alpha[pend] >= 1e-10]
+            lam_try[pend] = lam[pend] + alpha[pend, None] * delta[pend]
+        # stop: no decrease even at tiny steps, or lam at its bound
+        stop = ~done | (np.linalg.norm(lam, axis=1) >= lam_max * (1 - 1e-9))
+        if stop.any():
+            w_out[idx[stop]] = w[stop]
+            keep = ~stop
+            idx, lam, w, F, D, logm = (a[keep] for a in (idx, lam, w, F, D, logm))
+    w_out[idx] = w
+    return w_out
 
 
 def _mean_dir(w: np.ndarray, D: np.ndarray) -> np.ndarray:
@@ -220,7 +234,7 @@ def _restrict(prior: np.ndarray, allowed: np.ndarray) -> np.ndarray:
 
 def restore_linear_precision(priors: list[np.ndarray], X: np.ndarray, centres: np.ndarray,
                              point: np.ndarray | None = None, prune: float = 0.0,
-                             tol: float = 1e-12) -> np.ndarray:
+                             tol: float = 1e-12, reg: float = 1e-5) -> np.ndarray:
     """(n, H) weights with sum_{point h} w_h (c_h - X) = 0 where a non-negative solution exists.
 
     priors: (n, H) priors, rows sum to one, tried in order (narrow support first) for the
@@ -231,7 +245,7 @@ def restore_linear_precision(priors: list[np.ndarray], X: np.ndarray, centres: n
     """
     point = np.ones(priors[0].shape[1], bool) if point is None else np.asarray(point, bool)
     scale = max(float(np.ptp(X, axis=0).max()), 1e-12)
-    tol_rel = tol  # relative to the diameter
+    tol_rel = tol  # D is scaled by the diameter
 
     def dirs(rows):  # (k, H, 3) (c_h - X_i) / scale; frame handles unconstrained
         D = (centres[None, :, :] - X[rows, None, :]) / scale
@@ -248,18 +262,26 @@ def restore_linear_precision(priors: list[np.ndarray], X: np.ndarray, centres: n
     out = priors[0].copy()
     rows = np.arange(len(out))
     res = residual(out, dirs(rows))
-    for level, prior in enumerate(priors):
-        # outside the hull exactness is impossible: one short pass on the narrow prior
-        rows = np.flatnonzero((res > tol_rel) & ((level == 0) | ~outside))
-        iters = np.where(outside[rows], 20, 150)
+
+    def solve(prior_rows, D, out_r):
+        w = np.empty_like(prior_rows)
+        w[~out_r] = _maxent(prior_rows[~out_r], D[~out_r])
+        if out_r.any():  # relaxed: the residual -> (about) the distance to the support's hull
+            w[out_r] = _maxent(prior_rows[out_r], D[out_r], iters=30, reg=reg, tol=1e-9,
+                               lam_max=np.inf, trust=1e4)
+        return w
+
+    for prior in priors:
+        # (outside the hull exactness is impossible: wider priors get it nearer)
+        rows = np.flatnonzero(res > tol_rel)
         if not len(rows):
             break
-        D = dirs(rows)
-        w = _maxent(prior[rows], D, iters)
+        D, out_r = dirs(rows), outside[rows]
+        w = solve(prior[rows], D, out_r)
         if prune > 0:  # re-sparsify: prune, renormalise, solve again on the smaller support
             wp = np.where(w >= prune, w, 0.0)
             wp[np.arange(len(wp)), np.argmax(w, axis=1)] = np.max(w, axis=1)
-            w2 = _maxent(wp / wp.sum(axis=1, keepdims=True), D, iters)
+            w2 = solve(wp / wp.sum(axis=1, keepdims=True), D, out_r)
             r1, r2 = residual(w, D), residual(w2, D)
             w = np.where(((r2 <= tol_rel) | (r2 <= r1))[:, None], w2, w)
         r = residual(w, D)
@@ -277,7 +299,10 @@ def biharmonic_weights(mesh: TetMesh, handle_nodes: np.ndarray, *, prune: float 
     frame: optional (H,) bool, frame handles (excluded from the linear-precision constraint:
            a frame handle reproduces affine maps by the partition of unity alone)
     Weights are exactly 1 at a handle's own node and 0 at the other handles' nodes, lie in
-    [0, 1], sum to one per node, and are pruned below ``prune`` (before the precision step).
+    [0, 1], sum to one per node, are pruned below ``prune`` (then re-solved on the smaller
+    support where that stays exact; a few entries below ``prune`` survive where a point
+    needs them for linear precision) and reproduce sum_{point h} w_h c_h = X to 1e-12 x
+    diameter at every node inside the point handles' convex hull (see the module notes).
     """
     handle_nodes = np.asarray(handle_nodes, dtype=np.int64).ravel()
     H, n = len(handle_nodes), mesh.n_nodes
@@ -300,7 +325,7 @@ def biharmonic_weights(mesh: TetMesh, handle_nodes: np.ndarray, *, prune: float 
     centres = mesh.nodes[handle_nodes]
     floor = Wb + 1e-6  # last resort: every handle in the support (e.g. points on hull faces)
     floor /= floor.sum(axis=1, keepdims=True)
-    W = restore_linear_precision([Wp, Wb, floor], mesh.nodes, centres, point, prune=prune)
+    W = restore_linear_precision([Wp, floor], mesh.nodes, centres, point, prune=prune)
     W[W < 1e-15] = 0.0  # changes sum w c by < 1e-15 x diameter
     W /= W.sum(axis=1, keepdims=True)
     return sp.csr_matrix(W)

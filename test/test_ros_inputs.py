@@ -1,0 +1,205 @@
+"""Input validation at the node's boundary (NodeCore, no DDS): every bad input is rejected
+or repaired with a counter, the handlers never raise, and no output is ever non-finite."""
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+from contact_deform.ros import meshmsg
+from contact_deform.ros.core import NodeCore
+from contact_deform.ros.driver import joint_state_cdr, pose_stamped_cdr
+from contact_deform.ros.inputs import InputRejected, parse_pose_stamped, validate_pose
+from contact_deform.ros.params import NodeConfig
+
+T0 = 2 * 10**18  # [ns] a clock far from zero
+DT = 10**9 // 90
+
+
+@pytest.fixture(scope="module")
+def jelly_sim():
+    from contact_deform.dynamics.simulator import Simulator
+    return Simulator.from_scene_name("jelly", "small", models=None)
+
+
+@pytest.fixture(scope="module")
+def hand_sim():
+    from contact_deform.dynamics.simulator import Simulator
+    return Simulator.from_scene_name("hand", "small", models=None)
+
+
+def make_core(sim, **kw):
+    sim.reset()
+    logs = []
+    cfg = NodeConfig(scene="jelly", variant="small", models="none",
+                     colliders=["sphere", "star=/custom/star"], **kw)
+    core = NodeCore(sim, cfg, log=lambda level, msg: logs.append((level, msg)))
+    return core, logs
+
+
+def pose(t_ns=T0, frame="world", p=(0.0, 0.0, 0.2), q=(0.0, 0.0, 0.0, 1.0)):
+    return pose_stamped_cdr(t_ns, frame, p, q)
+
+
+def assert_outputs_finite(core, outs):
+    for topic, data in outs:
+        if topic.endswith("mesh/points"):
+            assert np.all(np.isfinite(meshmsg.read_pointcloud_xyz(data)[1]))
+        elif topic.endswith("mesh/marker"):
+            assert np.all(np.isfinite(meshmsg.read_marker_points(data)[1]))
+    assert np.all(np.isfinite(core.last_vertices))
+
+
+def test_collider_topics_and_unknown_collider_is_a_config_error(jelly_sim):
+    core, _ = make_core(jelly_sim)
+    assert core.input_topics() == {"/contact_deform/sphere/pose": "geometry_msgs/msg/PoseStamped",
+                                   "/custom/star": "geometry_msgs/msg/PoseStamped"}
+    from contact_deform.errors import ConfigError
+    with pytest.raises(ConfigError, match=r"\['cube'\] are not in scene"):
+        NodeCore(jelly_sim, NodeConfig(scene="jelly", colliders=["cube"]))
+
+
+def test_wrong_frame_is_rejected_naming_both_frames(jelly_sim):
+    core, logs = make_core(jelly_sim)
+    assert not core.on_pose("sphere", pose(frame="camera"), T0)
+    assert core.counters["wrong_frame"] == 1
+    assert "'camera'" in logs[-1][1] and "'world'" in logs[-1][1]
+
+
+@pytest.mark.parametrize("bad", [(math.nan, 0, 0), (0, math.inf, 0), (0, 0, -math.inf)])
+def test_non_finite_positions_rejected(jelly_sim, bad):
+    core, _ = make_core(jelly_sim)
+    assert not core.on_pose("sphere", pose(p=bad), T0)
+    assert core.counters == {"non_finite": 1}
+
+
+def test_quaternions_normalised_near_unit_rejected_otherwise(jelly_sim):
+    core, _ = make_core(jelly_sim, quat_tolerance=0.05)
+    q = np.array([0.0, 0.0, 0.6, 0.8]) * 1.03
+    assert core.on_pose("sphere", pose(q=tuple(q)), T0)
+    R = core.colliders["sphere"].target.R
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(core.colliders["sphere"].target.quat(), [0, 0, 0.6, 0.8], atol=1e-12)
+    for q in [(0, 0, 0, 0), (0, 0, 0.3, 0.4), (0, 0, 0, 2.0)]:
+        assert not core.on_pose("sphere", pose(t_ns=T0 + 1, q=q), T0)
+    assert core.counters["bad_quaternion"] == 3
+    p = parse_pose_stamped(pose(q=(0, 0, 0, 0)))
+    with pytest.raises(InputRejected, match="norm 0"):
+        validate_pose(p, "world", 0.05)
+
+
+def test_stamps_backwards_and_future_rejected_zero_stamp_accepted(jelly_sim):
+    core, _ = make_core(jelly_sim, max_future=0.5)
+    assert core.on_pose("sphere", pose(t_ns=T0), T0)
+    assert not core.on_pose("sphere", pose(t_ns=T0 - 1), T0)
+    assert not core.on_pose("sphere", pose(t_ns=T0 + 2 * 10**9), T0)
+    assert core.on_pose("sphere", pose(t_ns=0), T0)  # unstamped: taken as now
+    assert core.counters["stamp_backwards"] == 1 and core.counters["future_stamp"] == 1
+
+
+def test_malformed_bytes_are_counted_not_raised(jelly_sim):
+    core, _ = make_core(jelly_sim)
+    good = pose()
+    for data in [b"", b"\x00\x01\x00\x00", good[:20], b"\x01\x00" + good[2:]]:
+        assert not core.on_pose("sphere", data, T0)
+        assert not core.on_joint_state(data, T0)
+    assert core.counters["malformed"] == 8
+
+
+def test_teleport_is_counted_and_approached_at_bounded_speed(jelly_sim):
+    core, logs = make_core(jelly_sim, max_collider_speed=1.0)
+    core.on_pose("sphere", pose(p=(0.0, 0.0, 0.3)), T0)
+    core.step(T0)
+    assert np.allclose(core.colliders["sphere"].applied.t, [0, 0, 0.3])
+    core.on_pose("sphere", pose(t_ns=T0 + DT, p=(0.0, 0.0, 0.1)), T0 + DT)
+    assert core.counters["teleport"] == 1 and "jumped 0.200 m" in logs[-1][1]
+    for k in range(3):
+        core.step(T0 + (k + 2) * DT)
+    # three steps at 1 m/s and 90 Hz: 3/90 m of the 0.2 m jump
+    np.testing.assert_allclose(core.colliders["sphere"].applied.t[2], 0.3 - 3 / 90, atol=1e-12)
+
+
+def test_stale_input_is_held_and_flagged(jelly_sim):
+    core, _ = make_core(jelly_sim, stale_timeout=0.1)
+    core.on_pose("sphere", pose(p=(0.0, 0.0, 0.3)), T0)
+    core.step(T0)
+    assert not core.colliders["sphere"].stale
+    core.step(T0 + 2 * 10**8)
+    assert core.colliders["sphere"].stale and core.counters["stale"] == 1
+    np.testing.assert_allclose(core.colliders["sphere"].applied.t, [0, 0, 0.3])
+
+
+def test_joint_state_rules(hand_sim):
+    hand_sim.reset()
+    logs = []
+    core = NodeCore(hand_sim, NodeConfig(scene="hand", variant="small", models="none"),
+                    log=lambda level, msg: logs.append(msg))
+    names = core.joint_names
+    assert not core.on_joint_state(joint_state_cdr(T0, names[:2], [0.1]), T0)
+    assert core.counters["length_mismatch"] == 1 and "2 names and 1 positions" in logs[-1]
+    assert not core.on_joint_state(joint_state_cdr(T0, [], []), T0)
+    assert core.counters["empty"] == 1
+    assert not core.on_joint_state(joint_state_cdr(T0, names[:1], [math.nan]), T0)
+    assert core.counters["non_finite"] == 1
+    for k in range(3):  # unknown names: ignored, warned once
+        assert core.on_joint_state(joint_state_cdr(T0 + k, ["bogus", names[4]], [1.0, 0.5]), T0 + k)
+    assert core.counters["unknown_joint"] == 1 and sum("bogus" in m for m in logs) == 1
+    i = names.index(names[4])
+    assert hand_sim.angles[i] == 0.5
+    # a later message without that joint holds its last value
+    assert core.on_joint_state(joint_state_cdr(T0 + 5, [names[5]], [0.2]), T0 + 5)
+    assert hand_sim.angles[i] == 0.5 and hand_sim.angles[names.index(names[5])] == 0.2
+
+
+def test_throttled_logging(jelly_sim):
+    core, logs = make_core(jelly_sim, log_throttle=2.0)
+    for k in range(100):
+        core.on_pose("sphere", pose(frame="map"), T0 + k * 10**7)  # 1 s of bad poses
+    assert core.counters["wrong_frame"] == 100 and len(logs) == 1
+    core.on_pose("sphere", pose(frame="map"), T0 + 3 * 10**9)
+    assert len(logs) == 2
+
+
+def test_diagnostics_carry_counters_and_contact_state(jelly_sim):
+    from rclpy.serialization import deserialize_message
+    from diagnostic_msgs.msg import DiagnosticArray
+    core, _ = make_core(jelly_sim, diagnostics_rate=90.0)
+    core.on_pose("sphere", pose(frame="map"), T0)
+    outs = dict(core.step(T0))
+    d = deserialize_message(outs["/diagnostics"], DiagnosticArray)
+    by = {s.name: {kv.key: kv.value for kv in s.values} for s in d.status}
+    assert by["contact_deform: inputs"]["wrong_frame"] == "1"
+    assert by["contact_deform: contact sphere"]["active"] == "false"
+    assert "step_ms_median" in by["contact_deform: simulation"]
+    assert d.header.stamp.sec * 10**9 + d.header.stamp.nanosec == T0 + DT
+
+
+finite = st.floats(allow_nan=True, allow_infinity=True, width=64)
+small = st.floats(-0.2, 0.2)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(p=st.tuples(st.one_of(small, finite), st.one_of(small, finite), st.one_of(small, finite)),
+       q=st.tuples(finite, finite, finite, finite),
+       frame=st.sampled_from(["world", "map", ""]),
+       dt=st.integers(-10**9, 10**9),
+       junk=st.binary(max_size=80))
+def test_fuzz_pose_handler_never_raises_never_publishes_non_finite(jelly_sim, p, q, frame, dt, junk):
+    core, _ = make_core(jelly_sim, mesh_rate=90.0, marker_rate=90.0)
+    core.on_pose("sphere", pose(t_ns=T0 + dt, frame=frame, p=p, q=q), T0)
+    core.on_pose("star", junk, T0)
+    core.on_joint_state(junk, T0)
+    assert_outputs_finite(core, core.step(T0))
+    assert_outputs_finite(core, core.step(T0 + DT))
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(names=st.lists(st.sampled_from(["wrist_flex", "index_mcp_flex", "x", ""]), max_size=5),
+       pos=st.lists(finite, max_size=5))
+def test_fuzz_joint_handler(hand_sim, names, pos):
+    hand_sim.reset()
+    core = NodeCore(hand_sim, NodeConfig(scene="hand", variant="small", models="none",
+                                         colliders=["cube"]))
+    core.on_joint_state(joint_state_cdr(T0, names, pos), T0)
+    assert np.all(np.isfinite(hand_sim.angles))
+    assert_outputs_finite(core, core.step(T0))

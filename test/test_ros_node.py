@@ -1,0 +1,186 @@
+"""The node in process over DDS (isolated ROS_DOMAIN_ID from conftest): pose in -> mesh out,
+joint states move the skeleton, QoS compatibility, the latched topology, diagnostics."""
+import threading
+import time
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.qos import (DurabilityPolicy, QoSProfile, ReliabilityPolicy,  # noqa: E402
+                       qos_check_compatible, QoSCompatibility)
+from geometry_msgs.msg import PoseStamped  # noqa: E402
+from sensor_msgs.msg import JointState, PointCloud2  # noqa: E402
+from shape_msgs.msg import Mesh  # noqa: E402
+from visualization_msgs.msg import Marker  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from rclpy.serialization import deserialize_message  # noqa: E402
+
+from contact_deform.ros import meshmsg  # noqa: E402
+from contact_deform.ros.node import LATCHED, RELIABLE, SENSOR, ContactDeformNode  # noqa: E402
+from contact_deform.ros.params import NodeConfig  # noqa: E402
+
+TIMEOUT = 20.0
+
+
+@pytest.fixture(scope="module")
+def hand_sim():
+    from contact_deform.dynamics.simulator import Simulator
+    return Simulator.from_scene_name("hand", "small", models=None)
+
+
+class Harness:
+    """The node plus a peer node on one executor spinning in a thread."""
+
+    def __init__(self, sim, **cfg):
+        sim.reset()
+        self.ctx = rclpy.Context()
+        rclpy.init(context=self.ctx)
+        defaults = NodeConfig(scene="hand", variant="small", models="none", diagnostics_rate=10.0,
+                              **cfg)
+        self.node = ContactDeformNode(defaults, sim=sim, context=self.ctx)
+        self.peer = rclpy.create_node("peer", context=self.ctx)
+        self.ex = SingleThreadedExecutor(context=self.ctx)
+        self.ex.add_node(self.node)
+        self.ex.add_node(self.peer)
+        self.got: dict[str, list] = {}
+        self.thread = threading.Thread(target=self.ex.spin, daemon=True)
+        self.thread.start()
+
+    def subscribe(self, cls, topic, qos):
+        self.got[topic] = []
+        return self.peer.create_subscription(cls, topic, self.got[topic].append, qos, raw=True)
+
+    def wait(self, cond, timeout=TIMEOUT):
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            if cond():
+                return True
+            time.sleep(0.005)
+        return False
+
+    def close(self):
+        self.ex.shutdown()
+        self.thread.join(10)
+        self.node.close()
+        self.node.destroy_node()
+        self.peer.destroy_node()
+        rclpy.shutdown(context=self.ctx)
+
+
+def _pose_msg(node, z, frame="world"):
+    m = PoseStamped()
+    m.header.frame_id = frame
+    m.header.stamp = node.get_clock().now().to_msg()
+    m.pose.position.x, m.pose.position.y, m.pose.position.z = 0.0, 0.045, z
+    m.pose.orientation.w = 1.0
+    return m
+
+
+def test_pose_in_mesh_out(hand_sim):
+    h = Harness(hand_sim)
+    try:
+        h.subscribe(PointCloud2, "/contact_deform/mesh/points", RELIABLE)
+        h.subscribe(Marker, "/contact_deform/mesh/marker", RELIABLE)
+        h.subscribe(DiagnosticArray, "/diagnostics", RELIABLE)
+        pub = h.peer.create_publisher(PoseStamped, "/contact_deform/cube/pose", SENSOR)
+        assert h.wait(lambda: pub.get_subscription_count() > 0)
+        rest = hand_sim.rest_vertices.copy()
+        # press the cube 6 mm into the palm (surface z = -0.0125, cube half size 0.02)
+        z_touch = -0.0325
+        for k in range(60):
+            pub.publish(_pose_msg(h.peer, z_touch + 0.006 * min(1.0, k / 30)))
+            time.sleep(0.01)
+        assert h.wait(lambda: len(h.got["/diagnostics"]) >= 2)
+        assert h.node.core.counters.get("poses", 0) > 10
+        assert h.wait(lambda: h.node.core.stats.max_penetration > 1e-3)
+        n0 = len(h.got["/contact_deform/mesh/points"])
+        assert h.wait(lambda: len(h.got["/contact_deform/mesh/points"]) > n0 + 5)
+        hdr, xyz = meshmsg.read_pointcloud_xyz(h.got["/contact_deform/mesh/points"][-1])
+        assert hdr[2] == "world" and xyz.shape == rest.shape
+        d = xyz - rest
+        under = (np.abs(rest[:, 0]) < 0.015) & (np.abs(rest[:, 1] - 0.045) < 0.015) & (rest[:, 2] < 0)
+        far = rest[:, 1] > 0.15  # fingertips
+        assert d[under, 2].mean() > 5e-4            # the palm under the cube is pushed up (+z)
+        assert np.abs(d[under, 2]).mean() > 3 * np.abs(d[far, 2]).mean()
+        # stamps are simulation time: consecutive points messages exactly dt apart
+        stamps = [meshmsg.read_pointcloud_xyz(b)[0] for b in h.got["/contact_deform/mesh/points"][-5:]]
+        ns = np.array([s * 10**9 + n for s, n, _ in stamps])
+        assert set(np.diff(ns)) == {h.node.core.dt_ns}
+        # the marker carries the same surface, as triangles
+        _, P = meshmsg.read_marker_points(h.got["/contact_deform/mesh/marker"][-1])
+        assert P.shape == (3 * len(hand_sim.surface_faces), 3) and np.all(np.isfinite(P))
+        diag = deserialize_message(h.got["/diagnostics"][-1], DiagnosticArray)
+        by = {s.name: {kv.key: kv.value for kv in s.values} for s in diag.status}
+        assert by["contact_deform: contact cube"]["field"] == "none"
+        assert int(by["contact_deform: simulation"]["steps"]) > 0
+    finally:
+        h.close()
+
+
+def test_joint_states_move_the_skeleton(hand_sim):
+    h = Harness(hand_sim, colliders=["cube"])
+    try:
+        h.subscribe(PointCloud2, "/contact_deform/mesh/points", RELIABLE)
+        pub = h.peer.create_publisher(JointState, "/joint_states", SENSOR)
+        assert h.wait(lambda: pub.get_subscription_count() > 0)
+        rest = hand_sim.rest_vertices.copy()
+        names = [n for n in hand_sim.joint_names if n.startswith("index") and n.endswith("flex")]
+        for _ in range(40):
+            js = JointState(name=names, position=[0.8] * len(names))
+            js.header.stamp = h.peer.get_clock().now().to_msg()
+            pub.publish(js)
+            time.sleep(0.02)
+        assert h.wait(lambda: h.node.core.counters.get("joint_states", 0) >= 5)
+        n0 = len(h.got["/contact_deform/mesh/points"])
+        assert h.wait(lambda: len(h.got["/contact_deform/mesh/points"]) > n0 + 20)
+        _, xyz = meshmsg.read_pointcloud_xyz(h.got["/contact_deform/mesh/points"][-1])
+        move = np.linalg.norm(xyz - rest, axis=1)
+        tip = np.argmin(np.linalg.norm(rest - [0.0439, 0.1739, 0.0], axis=1))  # index fingertip
+        pinky_tip = np.argmin(np.linalg.norm(rest - [-0.0487, 0.1515, 0.0], axis=1))
+        assert move[tip] > 0.01                     # flexed by centimetres
+        assert move[pinky_tip] < 0.2 * move[tip]    # the other fingers stay
+        assert h.node.core.counters.get("unknown_joint", 0) == 0
+    finally:
+        h.close()
+
+
+def test_qos_compatibility_and_latched_topology(hand_sim):
+    # poses: best-effort subscription accepts reliable and best-effort publishers (WARNING
+    # only says liveliness is system_default on both sides; ERROR means they never connect)
+    be_pub = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
+    rel_pub = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
+    for p in (be_pub, rel_pub):
+        assert qos_check_compatible(p, SENSOR)[0] != QoSCompatibility.ERROR
+    # outputs: reliable publishers serve reliable and best-effort subscribers;
+    # the topology needs transient local on the subscriber too to get the old sample
+    assert qos_check_compatible(RELIABLE, QoSProfile(
+        depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))[0] != QoSCompatibility.ERROR
+    assert qos_check_compatible(LATCHED, LATCHED)[0] != QoSCompatibility.ERROR
+    assert qos_check_compatible(SENSOR, RELIABLE)[0] == QoSCompatibility.ERROR  # documented trap
+    h = Harness(hand_sim)
+    try:
+        pubs = [h.peer.create_publisher(PoseStamped, "/contact_deform/cube/pose", q)
+                for q in (be_pub, rel_pub)]
+        assert h.wait(lambda: all(p.get_subscription_count() > 0 for p in pubs))
+        for k in range(10):
+            for p in pubs:
+                p.publish(_pose_msg(h.peer, 0.3))
+            time.sleep(0.01)
+        assert h.wait(lambda: h.node.core.counters.get("poses", 0) >= 10)
+        # a late subscriber gets the topology published before it existed
+        h.subscribe(Mesh, "/contact_deform/mesh/topology", LATCHED)
+        h.subscribe(PointCloud2, "/contact_deform/mesh/points",
+                    QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
+        assert h.wait(lambda: len(h.got["/contact_deform/mesh/topology"]) == 1)
+        assert h.wait(lambda: len(h.got["/contact_deform/mesh/points"]) > 0)
+        mesh = deserialize_message(h.got["/contact_deform/mesh/topology"][0], Mesh)
+        F = np.array([t.vertex_indices for t in mesh.triangles])
+        np.testing.assert_array_equal(F, hand_sim.surface_faces)
+        assert len(mesh.vertices) == len(hand_sim.rest_vertices)
+        # a pose in another frame: rejected over DDS too, counted
+        pubs[1].publish(_pose_msg(h.peer, 0.3, frame="camera"))
+        assert h.wait(lambda: h.node.core.counters.get("wrong_frame", 0) == 1)
+    finally:
+        h.close()

@@ -1,0 +1,107 @@
+"""contact-deform-replay: recorded inputs go out with their original timing (p99 within
+2 ms at rate 1, checked at the sender and at a subscriber in another process), restamped,
+and a damaged bag replays what precedes the damage, then fails clearly."""
+import os
+import re
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip("rclpy")
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from geometry_msgs.msg import PoseStamped  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+
+from contact_deform.ros import bag  # noqa: E402
+from contact_deform.ros.core import JOINT_TYPE, POSE_TYPE, QOS_RECORD  # noqa: E402
+from contact_deform.ros.driver import joint_state_cdr, pose_stamped_cdr  # noqa: E402
+from contact_deform.ros.node import SENSOR  # noqa: E402
+from contact_deform.ros.replay import load_inputs, restamp  # noqa: E402
+from contact_deform.ros.inputs import parse_pose_stamped  # noqa: E402
+
+T0 = 10**18
+
+
+def _write(path, n=240, chunk_size=1 << 20):
+    """Poses at irregular 4..12 ms intervals (~1.9 s) and joint states every 5th."""
+    rng = np.random.default_rng(3)
+    gaps = rng.integers(4_000_000, 12_000_000, size=n)
+    times = T0 + np.concatenate([[0], np.cumsum(gaps[:-1])])
+    with bag.BagWriter(path, chunk_size=chunk_size) as w:
+        w.add_topic("/p", POSE_TYPE, QOS_RECORD["sensor"])
+        w.add_topic("/j", JOINT_TYPE, QOS_RECORD["sensor"])
+        w.add_topic("/out", "sensor_msgs/msg/PointCloud2", QOS_RECORD["reliable"])  # not an input
+        for k, t in enumerate(times):
+            w.write("/p", pose_stamped_cdr(int(t), "world", (k * 1e-3, 0, 0), (0, 0, 0, 1)), int(t))
+            if k % 5 == 0:
+                w.write("/j", joint_state_cdr(int(t), ["a"], [k * 0.01]), int(t))
+    return times
+
+
+def test_restamp_and_input_selection(tmp_path):
+    _write(tmp_path / "b", n=20)
+    msgs, damage = load_inputs(str(tmp_path / "b"))
+    assert damage is None and {m.topic for m in msgs} == {"/p", "/j"} and len(msgs) == 24
+    p = parse_pose_stamped(restamp(msgs[0].data, 5 * 10**9 + 7))
+    assert p.stamp_ns == 5 * 10**9 + 7 and p.frame_id == "world"
+
+
+def test_replay_timing_at_rate_1(tmp_path):
+    times = _write(tmp_path / "b")
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node("replay_listener", context=ctx)
+    rx = {"/p": [], "/j": []}
+
+    def on(topic):
+        return lambda data: rx[topic].append((time.perf_counter_ns(), data))
+
+    node.create_subscription(PoseStamped, "/p", on("/p"), SENSOR, raw=True)
+    node.create_subscription(JointState, "/j", on("/j"), SENSOR, raw=True)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    th = threading.Thread(target=ex.spin, daemon=True)
+    th.start()
+    try:
+        out = subprocess.run([sys.executable, "-m", "contact_deform.ros.replay", str(tmp_path / "b"),
+                              "--wait", "20"], capture_output=True, text=True, timeout=90,
+                             env=dict(os.environ))
+    finally:
+        ex.shutdown()
+        th.join(10)
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+    assert out.returncode == 0, out.stderr
+    m = re.search(r"sent (\d+) messages; timing error p50 ([\d.]+) ms, p99 ([\d.]+) ms", out.stdout)
+    assert m and int(m.group(1)) == len(times) + len(times[::5])
+    assert float(m.group(3)) < 2.0  # sender: sent - scheduled, 99th percentile
+    assert len(rx["/p"]) == len(times)  # nothing lost, in order
+    xs = [parse_pose_stamped(d).position[0] for _, d in rx["/p"]]
+    assert np.allclose(xs, np.arange(len(times)) * 1e-3)
+    # receiver: arrival offsets against the recorded offsets (DDS latency drops out)
+    arrival = np.array([t for t, _ in rx["/p"]], dtype=np.int64)
+    err = ((arrival - arrival[0]) - (times - times[0])) * 1e-6
+    err -= np.median(err)
+    assert np.percentile(np.abs(err), 99) < 2.0
+    # restamped at send time: stamps follow the arrival clock, not the recording's
+    stamps = np.array([parse_pose_stamped(d).stamp_ns for _, d in rx["/p"]])
+    assert np.all(np.diff(stamps) > 0) and stamps[0] > times[-1]
+
+
+def test_damaged_bag_replays_what_precedes_then_errors(tmp_path):
+    _write(tmp_path / "b", chunk_size=2000)  # many chunks, as a long recording has
+    data = (tmp_path / "b" / "b_0.mcap").read_bytes()
+    (tmp_path / "cut.mcap").write_bytes(data[: len(data) // 2])
+    msgs, damage = load_inputs(str(tmp_path / "cut.mcap"))
+    assert damage is not None and "damaged after" in damage
+    assert 50 < len(msgs) < 288
+    assert [m.log_time for m in msgs] == sorted(m.log_time for m in msgs)
+    (tmp_path / "junk.mcap").write_bytes(b"not an mcap at all")
+    out = subprocess.run([sys.executable, "-m", "contact_deform.ros.replay",
+                          str(tmp_path / "junk.mcap"), "--wait", "0"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "error" in out.stderr and "junk.mcap" in out.stderr
