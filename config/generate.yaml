@@ -21,7 +21,7 @@ defaults:
     slide: 0.15               # x object diagonal, second half of each push
     stiffness: 2.0e+7         # penalty [Pa/m] of the subspace pushes
     newton_iterations: 12
-    tolerance: 1.0e-6
+    tolerance: 1.0e-4          # Newton stops when max |dq| < this x object diagonal
     pose_candidates: 200      # hand: random joint poses within the limits
   solver: {}
 

@@ -13,7 +13,7 @@ default:
   damping_stiffness: 0.002  # Rayleigh beta [s] (on the rest reduced stiffness)
   gravity: [0.0, 0.0, -9.81]
   kinematic_bones: false    # skeleton: bones set to the FK target (true) or pulled by springs
-  bone_spring_frequency: 30.0  # [Hz] spring bone -> FK target (mass-weighted, 12 dof per bone)
+  bone_spring_frequency: 60.0  # [Hz] spring bone -> FK target (mass-weighted, 12 dof per bone)
   tether_frequency: 0.0     # [Hz] soft spring of every free handle to its rest (0 = off)
   field_linearised: true    # evaluate each field once per substep (with its Jacobian) and
                             # linearise it for the Newton iterations (false: every iterate)
@@ -32,8 +32,9 @@ default:
   max_kinetic_energy: 50.0  # implausible above this [J]
   recovery_substeps: 4      # a failed frame is retried with substeps x this, then subspace only
 scenes:
-  duck:
+  duck:                     # a free body, held near its rest place by a soft tether
     gravity: [0.0, 0.0, 0.0]
-    tether_frequency: 2.0
+    tether_frequency: 6.0
+    damping_mass: 4.0
   hand:
     gravity: [0.0, 0.0, 0.0]

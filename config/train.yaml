@@ -5,7 +5,7 @@ field:
   activation: tanh
   sparse: true          # Eq. 4, W(X) = diag(U(X)); false = the dense ablation (Eq. 3)
 train:
-  epochs: 300
+  epochs: 200
   batch_size: 4096      # points per step (nodes + 2 x edge pairs)
   lr: 0.01
   lr_final: 0.0001      # cosine decay
@@ -15,7 +15,7 @@ train:
   far_fraction: 0.1     # share of far nodes / edges kept (so the field learns zero there)
   val_fraction: 0.2     # configurations held out for validation / early stopping
   patience: 30
-  max_steps_per_epoch: 0
+  max_steps_per_epoch: 100  # an epoch: a random subset of <= 100 steps (~18 ms each on CPU at 4096)
   min_steps_per_epoch: 20  # small data sets: several passes per epoch
   seed: 0
   device: auto          # cuda if available, else cpu

@@ -168,7 +168,8 @@ def load_or_build_plan(out: Path, scene, collider_name: str, settings: GenerateS
             diff = sorted(k for k in set(old) | set(req) if old.get(k) != req.get(k))
             if "settings" in diff:
                 so, sn = old.get("settings", {}), req["settings"]
-                diff += [f"settings.{k}" for k in sorted(set(so) | set(sn)) if so.get(k) != sn.get(k)]
+                diff += [f"settings.{k}" for k in sorted(set(so) | set(sn))
+                         if so.get(k) != sn.get(k)]
             raise DataError(f"{path}: made for another request (differs in {diff}); expected "
                             f"{ {k: req[k] for k in diff if k in req} }, found "
                             f"{ {k: old.get(k) for k in diff if k in old} }; use a new --out")
@@ -179,7 +180,7 @@ def load_or_build_plan(out: Path, scene, collider_name: str, settings: GenerateS
     return plan
 
 
-# ---- the solves -----------------------------------------------------------------------------------
+# ---- the solves ------------------------------------------------------------------------------
 _STATE: dict[str, Any] = {}
 
 
@@ -196,17 +197,30 @@ def _init_worker(scene_name: str, variant: str, collider_name: str, solver_dict:
                                          scene.fixed_nodes, settings))
 
 
-def _solve_task(job: dict) -> list[dict]:
+def _fresh_preconditioner(solver) -> None:
+    """Forget a preconditioner kept from the previous task, so that a task's results do
+    not depend on which tasks ran before it in this process (resume, --jobs)."""
+    lin = getattr(solver, "linear", None)
+    if hasattr(lin, "reset"):
+        lin.reset()
+    elif lin is not None and hasattr(lin, "M"):
+        lin.M, lin.last_cg = None, np.inf
+
+
+def _solve_task(job: dict, report=None) -> list[dict]:
     """Solve one task's depths m0.. in order, warm-started; write the pending ones.
-    Returns one record per written or failed sample."""
+    Returns one record per written or failed sample (or hands each to ``report`` as soon
+    as it exists, and returns [])."""
     from .geometry import Pose
 
     scene, collider, solver, out = (_STATE[k] for k in ("scene", "collider", "solver", "out"))
+    _fresh_preconditioner(solver)
     q = np.asarray(job["q"])
     R = np.asarray(job["R"]).reshape(3, 3)
     xs = scene.subspace.deform(q)
     d = None if job["d0"] is None else np.asarray(job["d0"])
-    recs = []
+    recs: list[dict] = []
+    emit = recs.append if report is None else (lambda rec: report([rec]))
     for m in range(job["m0"], job["m_end"]):
         idx = job["samples"][m]
         pose = Pose(R, job["translations"][m])
@@ -221,13 +235,14 @@ def _solve_task(job: dict) -> list[dict]:
             rec["status"] = "failed"
             d = None  # next depth starts cold
             if m in job["pending"]:
-                recs.append(rec)
+                emit(rec)
             continue
         d = res.d
         if m in job["pending"]:
             write_sample(out, idx, q=q, R=R, t=pose.t, depth=job["depths"][m],
                          contact_node=job["contact_node"], config_index=job["config_index"],
-                         rotation_index=job["rotation_index"], location_index=job["location_index"],
+                         rotation_index=job["rotation_index"],
+                         location_index=job["location_index"],
                          task=job["task"], r=res.d @ R,  # r_i = R^T d_i (collider frame)
                          converged=bool(res.converged), iterations=int(res.iterations),
                          residual=float(res.residual), seconds=float(res.seconds),
@@ -239,7 +254,7 @@ def _solve_task(job: dict) -> list[dict]:
             if not res.converged:
                 rec["reason"] = (f"not converged after {res.iterations} Newton iterations "
                                  f"(residual {res.residual:.3g})")
-            recs.append(rec)
+            emit(rec)
     return recs
 
 
@@ -296,18 +311,70 @@ def plan_jobs(plan: dict, out: Path, limit: int | None = None,
     return jobs, counts
 
 
-def generate(scene_name: str, collider_name: str, out: str | Path, variant: str = "small",
+class DirectoryLock:
+    """DIR/.generate.lock holding the pid: one generation per directory at a time. A lock
+    left by a killed run (its pid is gone) is taken over."""
+
+    def __init__(self, out: Path):
+        self.path = Path(out) / ".generate.lock"
+
+    def __enter__(self):
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        for _ in range(2):
+            try:
+                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            except FileExistsError:
+                try:
+                    pid = int(self.path.read_text().strip() or 0)
+                except (OSError, ValueError):
+                    pid = 0
+                if pid and pid != os.getpid() and _alive(pid):
+                    raise DataError(f"{self.path.parent}: being generated by process {pid} "
+                                    f"(lock {self.path}); expected no other run") from None
+                self.path.unlink(missing_ok=True)  # stale
+                continue
+            with os.fdopen(fd, "w") as f:
+                f.write(str(os.getpid()))
+            return self
+        raise DataError(f"{self.path}: could not take the lock")
+
+    def __exit__(self, *exc):
+        self.path.unlink(missing_ok=True)
+        return False
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def generate(scene_name: str, collider_name: str, out: str | Path, variant: str = "full",
              settings: GenerateSettings | None = None, limit: int | None = None,
              retry_failed: bool = False, progress: bool = True, log=print) -> dict:
-    """Plan (or reload the plan of) DIR and solve what is missing. Returns the summary."""
-    from tqdm import tqdm
-
+    """Plan (or reload the plan of) DIR and solve what is missing. Returns the summary:
+    planned, already_done, skipped_failed, to_solve, left_after_limit, ok, not_converged,
+    failed, interrupted, wall_seconds, solve_seconds_mean / _total, configuration_seconds."""
     from .scenes import build_scene
 
     out = Path(out)
     settings = settings or load_settings(scene_name, variant)
     t0 = time.perf_counter()
     scene = build_scene(scene_name, variant)
+    with DirectoryLock(out):
+        return _generate(scene, collider_name, out, settings, limit, retry_failed, progress,
+                         log, t0)
+
+
+def _generate(scene, collider_name, out, settings, limit, retry_failed, progress, log, t0):
+    from tqdm import tqdm
+
+    for tmp in (out / "samples").glob(".*.tmp*"):  # left by a killed run (never complete)
+        tmp.unlink()
     plan = load_or_build_plan(out, scene, collider_name, settings)
     solver = solver_settings(settings)
     write_meta(out, {
@@ -344,7 +411,7 @@ def generate(scene_name: str, collider_name: str, out: str | Path, variant: str 
         if settings.jobs <= 1 or len(jobs) <= 1:
             _init_worker(*init)
             for j in jobs:
-                consume(_solve_task(j))
+                _solve_task(j, report=consume)  # the bar moves per sample
         else:
             for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
                 os.environ[k] = "1"  # inherited by the spawned workers before numpy loads
@@ -365,5 +432,5 @@ def generate(scene_name: str, collider_name: str, out: str | Path, variant: str 
     log(f"solved {done_now} ({stats['not_converged']} not converged), {stats['failed']} failed"
         f"{' [interrupted]' if interrupted else ''}; {wall:.1f} s wall"
         + (f", {summary['solve_seconds_mean']:.2f} s per solve" if secs else "")
-        + (f"; failures in {out / 'failed.jsonl'}" if stats["failed"] or stats["not_converged"] else ""))
+        + (f"; see {out / 'failed.jsonl'}" if stats["failed"] or stats["not_converged"] else ""))
     return summary

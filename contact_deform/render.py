@@ -71,7 +71,7 @@ def _frame_axis(ax, points: np.ndarray, view_dir: np.ndarray | None) -> None:
     ax.set_xlim(c[0] - h, c[0] + h)
     ax.set_ylim(c[1] - h, c[1] + h)
     ax.set_zlim(c[2] - h, c[2] + h)
-    ax.set_box_aspect((1, 1, 1))
+    ax.set_box_aspect((1, 1, 1), zoom=1.35)
     if view_dir is not None:  # look along -view_dir (camera on the view_dir side)
         d = np.asarray(view_dir, np.float64) / max(np.linalg.norm(view_dir), 1e-30)
         ax.view_init(elev=np.degrees(np.arcsin(np.clip(d[2], -1, 1))),
@@ -82,7 +82,7 @@ def _frame_axis(ax, points: np.ndarray, view_dir: np.ndarray | None) -> None:
 def comparison_figure(path: str | Path, panels: list[Panel], *, label: str = "",
                       vmax: float | None = None, collider: tuple | None = None,
                       view_dir: np.ndarray | None = None, suptitle: str = "",
-                      cmap: str = "inferno", focus: np.ndarray | None = None,
+                      cmap: str = "viridis", focus: np.ndarray | None = None,
                       focus_radius: float | None = None) -> Path:
     """Panels side by side on one colour scale [0, vmax], one colour bar.
 
@@ -91,7 +91,8 @@ def comparison_figure(path: str | Path, panels: list[Panel], *, label: str = "",
     framing the whole mesh."""
     plt = _pyplot()
     n = len(panels)
-    fig = plt.figure(figsize=(3.2 * n + 0.8, 3.6), dpi=110)
+    fig = plt.figure(figsize=(2.8 * n + 0.8, 3.2), dpi=110)
+    fig.subplots_adjust(left=0.0, right=0.9, bottom=0.0, top=0.88, wspace=0.0)
     vals = [p.values for p in panels if p.values is not None]
     vmax = float(vmax if vmax is not None else (max(np.max(v) for v in vals) if vals else 1.0))
     vmax = vmax if vmax > 0 else 1.0

@@ -242,3 +242,51 @@ def test_pressed_trajectory_against_quasistatic_full_fem():
     for (fs, ff), e in zip(forces, errs):
         assert fs < 0 and ff < 0 and 0.3 < fs / ff < 3.0  # pushed down, like the FEM
         assert e < 2.0  # subspace only: the coarse 8-handle block cannot dent (reported)
+
+
+def test_linearised_field_matches_exact_gradient_at_the_first_iterate():
+    """With ``field_linearised`` the field runs once per substep; at that state the energy and
+    gradient equal the exact ones, and the linearised energy's gradient matches its FD."""
+    fld = RadialField(amp=0.08, sigma=0.03, gain=0.5)
+    sc = box_scene()
+    out = {}
+    for lin in (False, True):
+        sim = Simulator(sc, {"ball": fld}, cfg(field_linearised=lin, reach_margin=0.05))
+        pose = Pose(axis_angle_to_matrix([0.2, 0.1, 0.4]), [0.005, -0.004, 0.074])
+        sim.set_collider_pose("ball", pose)
+        q = sim.q + 0.001 * np.random.default_rng(3).standard_normal(len(sim.q))
+        contact = sim._contact_stage(q, sim.poses, True)
+        out[lin] = (contact, contact.energy(q, grad=True))
+    (E0, g0, H0), (E1, g1, H1) = out[False][1], out[True][1]
+    assert abs(E1 - E0) <= 1e-12 * E0 and np.allclose(g1, g0, rtol=1e-9, atol=1e-12 * np.abs(g0).max())
+    contact = out[True][0]
+    dq = np.random.default_rng(4).standard_normal(len(q)) * 1e-6
+    fd = (contact.energy(q + dq) - contact.energy(q - dq)) / 2
+    assert abs(fd - g1 @ dq) <= 1e-5 * abs(fd)
+
+
+@pytest.mark.parametrize("kinematic", [False, True])
+def test_skeleton_bones_follow_joint_targets(kinematic):
+    scenes = pytest.importorskip("contact_deform.scenes")
+    sc = scenes.build_scene("hand", "small")
+    sim = Simulator(sc, None, SimConfig.load(scene="hand").replace(
+        kinematic_bones=kinematic, cubature_elements=60))
+    names = sim.joint_names
+    assert len(names) == sc.skeleton.n_dofs and "index_mcp_flex" in names
+    targets = {"index_mcp_flex": 0.6, "index_pip_flex": 0.5, "wrist_flex": 0.2}
+    assert sim.set_joint_targets({**targets, "not_a_joint": 1.0}) == ["not_a_joint"]
+    for _ in range(60):
+        r = sim.step()
+        assert r.ok
+    ang = np.zeros(len(names))
+    for n, v in targets.items():
+        ang[names.index(n)] = v
+    F = sc.skeleton.fk(ang)
+    got = sim.subspace.frames(sim.q)[: len(F)]
+    err = np.abs(got[:, :, 3] - F[:, :, 3]).max()
+    if kinematic:
+        assert err < 1e-12
+    else:  # stiff springs: within 2 mm after 60 frames, and visibly moved
+        assert err < 2e-3
+    moved = np.abs(r.vertices - sim.rest_vertices).max()
+    assert moved > 0.02

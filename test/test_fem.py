@@ -274,3 +274,45 @@ def test_load_path_and_bad_inputs():
         NullSpaceSolver(mesh, MAT, sp.csr_matrix((5, 3)), None)
     with pytest.raises(SolverError):
         NullSpaceSolver(mesh, MAT, sp.csr_matrix((3 * mesh.n_nodes, 3)), None, method="magic")
+
+
+def test_both_hessians_from_one_eigensystem():
+    rng = np.random.default_rng(10)
+    em = ElasticModel(box_tet_mesh([0, 0, 0], [1, 1, 1], (1, 1, 1)), MAT)
+    F = np.eye(3) + 0.3 * rng.standard_normal((100, 3, 3))
+    _, _, H = em.element_terms(F, project=False)
+    _, _, Hp = em.element_terms(F, project=True)
+    _, _, (H2, Hp2) = em.element_terms(F, project="both")
+    np.testing.assert_allclose(H2, H, atol=1e-9 * np.abs(H).max())
+    np.testing.assert_allclose(Hp2, Hp, atol=1e-12 * np.abs(H).max())
+
+
+@pytest.mark.parametrize("hessian", ["exact", "projected"])
+def test_full_solve_hessian_modes_agree(hessian):
+    mesh = box_tet_mesh([0, 0, 0], [1.0, 1.0, 0.5], (5, 5, 3))
+    fixed = np.flatnonzero(mesh.nodes[:, 2] < 1e-9)
+    pose = Pose(np.eye(3), [0.5, 0.5, 0.5 + 0.3 - 0.05])
+    s = SolverSettings(newton_rtol=1e-10, hessian=hessian)
+    r = solve_full(mesh, MAT, Sphere(0.3), pose, fixed, s)
+    ref = solve_full(mesh, MAT, Sphere(0.3), pose, fixed,
+                     SolverSettings(newton_rtol=1e-10, load_steps=3))
+    assert r.converged and ref.converged
+    assert np.linalg.norm(r.x - ref.x) <= 1e-7 * np.linalg.norm(ref.d)
+    assert r.force[2] < 0
+
+
+def test_cli_fem_writes_npz_and_picture(tmp_path):
+    from contact_deform.cli.fem import main
+
+    out, png = tmp_path / "c.npz", tmp_path / "c.png"
+    rc = main(["--scene", "jelly", "--variant", "small", "--collider", "sphere",
+               "--contact-point", "0", "0", "1", "--depth", "0.004", "--out", str(out),
+               "--picture", str(png)])
+    assert rc == 0 and png.stat().st_size > 1000
+    z = np.load(out)
+    assert bool(z["converged"]) and z["nodes"].shape == z["displacement"].shape
+    np.testing.assert_allclose(z["nodes"], z["x_s"] + z["displacement"])
+    assert z["contact_force"][2] < 0  # pressed down from above
+    assert 0 < np.abs(z["displacement"]).max() < 0.05
+    assert main(["--scene", "jelly", "--variant", "small", "--collider", "nope",
+                 "--contact-node", "0", "--out", str(out)]) == 2

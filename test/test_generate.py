@@ -9,7 +9,6 @@ from contact_deform.cli import generate as cli
 from contact_deform.errors import ConfigError, DataError
 from contact_deform.field.data import SampleSet
 from contact_deform.fem import solver as fem_solver
-from contact_deform.geometry import Pose
 from contact_deform.paths import config_dir
 from contact_deform.scenes import build_scene
 
@@ -53,7 +52,8 @@ def test_generation_writes_readable_null_space_samples(full_run):
     assert len(s) == N_SAMPLES and s.indices().tolist() == list(range(N_SAMPLES))
     scene = build_scene("jelly", "small")
     assert s.meta["scene_digest"] == scene.digest() and s.meta["collider"] == COLLIDER
-    assert s.meta["subspace"] == {"n_handles": scene.subspace.n_handles, "n_dof": scene.subspace.n_dof}
+    sub = scene.subspace
+    assert s.meta["subspace"] == {"n_handles": sub.n_handles, "n_dof": sub.n_dof}
     for key in ("material", "sampling", "solver"):
         assert key in s.meta
     U = scene.subspace.basis
@@ -76,7 +76,8 @@ def test_generation_writes_readable_null_space_samples(full_run):
         col = scene.colliders[COLLIDER]
         lead = z["R"] @ col.support(z["R"].T @ -n) + z["t"]
         assert np.allclose(lead, p - float(z["depth"]) * n, atol=1e-12)
-        assert np.isclose(np.linalg.norm(n), 1.0) and np.allclose(p, scene.subspace.deform(z["q"])[task["contact_node"]])
+        assert np.isclose(np.linalg.norm(n), 1.0)
+        assert np.allclose(p, sub.deform(z["q"])[task["contact_node"]])
     depths = [plan["tasks"][t]["depths"] for t in range(len(plan["tasks"]))]
     assert all(0 < a < b <= 0.01 for a, b in depths)
 
@@ -151,7 +152,8 @@ def test_cli_with_two_jobs_matches_the_serial_run(tmp_path, full_run, capsys):
     ref, _ = full_run
     out = tmp_path / "gen"
     args = ["--scene", "jelly", "--variant", "small", "--collider", COLLIDER, "--out", str(out),
-            "--configurations", "2", "--locations", "2", "--rotations", "1", "--depths", "2", "--max-depth", "0.01",
+            "--configurations", "2", "--locations", "2", "--rotations", "1", "--depths", "2",
+            "--max-depth", "0.01",
             "--jobs", "2", "--no-progress", "--summary", str(tmp_path / "s.json")]
     # the small variant's candidate pushes (paths 2) differ from TINY's: use TINY's via YAML
     cfg = tmp_path / "gen.yaml"
@@ -169,6 +171,59 @@ def test_cli_with_two_jobs_matches_the_serial_run(tmp_path, full_run, capsys):
     assert a.indices().tolist() == b.indices().tolist()
     for i in a.indices():  # the same solves, in other processes: the same numbers
         assert np.allclose(a.load(i)["r"], b.load(i)["r"], rtol=0, atol=1e-7)
-    bad = ["--scene", "jelly", "--variant", "small", "--collider", "cube", "--out", str(tmp_path / "x")]
+    bad = ["--scene", "jelly", "--variant", "small", "--collider", "cube",
+           "--out", str(tmp_path / "x")]
     assert cli.main(bad + ["--config", str(cfg), "--no-progress"]) == 2
     assert "no collider 'cube'" in capsys.readouterr().err
+
+
+def test_a_killed_generation_resumes_to_the_same_set(tmp_path, full_run):
+    """SIGKILL a CLI run after its first samples, then finish in-process."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import yaml
+
+    ref, _ = full_run
+    out = tmp_path / "gen"
+    cfg = tmp_path / "gen.yaml"
+    data = yaml.safe_load((config_dir() / "generate.yaml").read_text())
+    data["jelly"]["variants"]["small"].update({k: v for k, v in TINY.items()})
+    cfg.write_text(yaml.safe_dump(data))
+    cmd = [sys.executable, "-m", "contact_deform.cli.generate", "--scene", "jelly",
+           "--variant", "small", "--collider", COLLIDER, "--out", str(out), "--config", str(cfg),
+           "--no-progress"]
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
+    p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while not (out / "samples" / "000001.npz").exists() and p.poll() is None:
+            assert time.monotonic() < deadline, "the generator wrote nothing within 60 s"
+            time.sleep(0.05)
+    finally:
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+    before = {f.name: f.stat().st_mtime_ns for f in (out / "samples").glob("*.npz")}
+    assert 2 <= len(before) and (out / ".generate.lock").exists()  # left behind by the kill
+    settings = datagen.load_settings("jelly", "small", config=cfg)
+    s = datagen.generate("jelly", COLLIDER, out, "small", settings, progress=False,
+                         log=lambda *a: None)
+    assert s["already_done"] == len(before) and s["to_solve"] == N_SAMPLES - len(before)
+    assert {f: (out / "samples" / f).stat().st_mtime_ns for f in before} == before
+    a, b = SampleSet(out), SampleSet(ref)
+    assert a.indices().tolist() == b.indices().tolist()
+    for i in a.indices():
+        assert np.abs(a.load(i)["r"] - b.load(i)["r"]).max() <= 1e-3 * np.abs(b.load(i)["r"]).max()
+    assert not (out / ".generate.lock").exists()
+
+
+def test_one_generation_per_directory(tmp_path):
+    out = tmp_path / "gen"
+    with datagen.DirectoryLock(out):
+        other = datagen.DirectoryLock(out)
+        other.path.write_text("1")  # pid 1 is always alive
+        with pytest.raises(DataError, match="being generated by process 1"):
+            other.__enter__()

@@ -83,10 +83,11 @@ def test_contact_nodes_spread_over_the_allowed_region():
     D = S.geodesic_distances(G, picks)[:, picks]
     rng = np.random.default_rng(0)
     allowed = m.surface_nodes[region[m.surface_nodes]]
-    Dr = S.geodesic_distances(G, rng.choice(allowed, 12, replace=False))
-    min_fps = D[~np.eye(12, dtype=bool)].min()
-    assert min_fps > 0.3  # 12 points on 2 m^2: spacing ~0.4 m
-    assert min_fps > Dr[:, allowed].min() + 0.1 or min_fps > 2 * np.sort(Dr[:, rng.choice(allowed, 12)], 1)[:, 1].min()
+    rand = rng.choice(allowed, 12, replace=False)
+    Dr = S.geodesic_distances(G, rand)[:, rand]
+    off = ~np.eye(12, dtype=bool)
+    assert D[off].min() > 0.3  # 12 points on ~2 m^2: spacing ~0.4 m
+    assert D[off].min() > 2 * Dr[off].min()
 
 
 def test_vertex_normals_of_a_box_point_outward():
@@ -117,8 +118,9 @@ def test_rotation_distance_is_the_axis_angle_norm_and_a_metric():
     G = axis_angle_to_matrix([0.3, -1.1, 0.4])
     assert np.allclose(S.rotation_distances(G @ R, G @ R), D, atol=1e-7)
     assert np.allclose(S.rotation_distances(R @ G, R @ G), D, atol=1e-7)
-    small = axis_angle_to_matrix([1e-6, 0, 0])
-    assert np.isclose(S.rotation_distances(np.eye(3)[None], small[None])[0, 0], 1e-6, rtol=1e-6)
+    for th in (1e-9, 1e-6, 1e-3):  # no cancellation near zero
+        small = axis_angle_to_matrix([0.0, th, 0.0])
+        assert np.isclose(S.rotation_distances(np.eye(3)[None], small[None])[0, 0], th, rtol=1e-6)
 
 
 def test_rotation_fps_spreads_better_than_random():
@@ -148,23 +150,15 @@ def test_depth_schedule_is_even_with_bounded_noise():
 def test_place_collider_gives_the_requested_penetration(collider):
     rng = np.random.default_rng(4)
     for _ in range(10):
-        n = rng.standard_normal(3)
-        n /= np.linalg.norm(n)
+        R = S.random_rotations(1, rng)[0]
         p = rng.standard_normal(3) * 0.1
-        if isinstance(collider, Box):  # a face-aligned rotation: the leading face is flat
-            axis = rng.integers(3)
-            sign = rng.choice([-1.0, 1.0])
+        if isinstance(collider, Box):  # the normal opposite a box face: a flat leading face
             e = np.zeros(3)
-            e[axis] = sign
-            # rotate collider-frame e onto -n, then spin about n
-            v = np.cross(e, -n)
-            ang = np.arctan2(np.linalg.norm(v), e @ -n)
-            R0 = axis_angle_to_matrix(v / max(np.linalg.norm(v), 1e-15) * ang) if np.linalg.norm(v) > 1e-12 \
-                else (np.eye(3) if e @ -n > 0 else axis_angle_to_matrix(np.array([1, 0, 0]) * np.pi))
-            R = axis_angle_to_matrix(n * rng.uniform(0, 2 * np.pi)) @ R0
-            assert np.allclose(R @ e, -n)
+            e[rng.integers(3)] = rng.choice([-1.0, 1.0])
+            n = -R @ e
         else:
-            R = S.random_rotations(1, rng)[0]
+            n = rng.standard_normal(3)
+            n /= np.linalg.norm(n)
         for depth in (0.0, 0.003, 0.011):
             pose = S.place_collider(collider, R, p, n, depth)
             phi, _ = collider.sdf_world(pose, p[None])
@@ -203,7 +197,8 @@ def test_configuration_distance_is_rigid_free(kinds):
     Q = np.array(Q)
     F = S.configuration_features(sub, Q)
     assert F.shape == (8, 8, 12)
-    assert np.allclose(F[6], F[2], atol=1e-10) and np.allclose(F[7], S.configuration_features(sub, q0[None])[0], atol=1e-10)
+    assert np.allclose(F[6], F[2], atol=1e-10)
+    assert np.allclose(F[7], S.configuration_features(sub, q0[None])[0], atol=1e-10)
     D = S.configuration_distances(sub, np.vstack([Q, q0]))
     assert D[6, 2] < 1e-6 and D[7, 8] < 1e-6
     off = D[:6, :6][~np.eye(6, dtype=bool)]
@@ -218,3 +213,52 @@ def test_point_handle_rest_frames_are_identity():
     T = S.handle_frames_rigid_free(sub, sub.rest_state()[None])
     assert np.allclose(T[0, :, :3, :3], np.eye(3), atol=1e-12)
     assert np.allclose(T[0, :, :3, 3], sub.centres)
+
+
+# ---- candidate configurations (configurations.py) -------------------------------------------
+def test_subspace_pushes_hold_the_free_duck_and_balance_the_contact():
+    from contact_deform.fem.contact import PenaltyContact
+    from contact_deform.fem.elastic import ElasticModel
+    from contact_deform.field import configurations as C
+    from contact_deform.scenes import build_scene
+
+    sc = build_scene("duck", "small")
+    sub, X = sc.subspace, sc.mesh.nodes
+    qs = C.SubspaceQuasiStatic(sc, 2e7)
+    q0 = sub.rest_state()
+    col = sc.colliders["sphere"]
+    # no contact: the rest state is the equilibrium
+    far = S.place_collider(col, np.eye(3), X[0] + 1.0, np.array([0, 0, 1.0]), 0.0)
+    assert np.allclose(qs.solve(q0, col, far), q0, atol=1e-12)
+    node = S.select_contact_nodes(X, sc.mesh.faces, 2)[1]
+    nrm = S.vertex_normals(X, sc.mesh.faces, smoothing=2)
+    pose = S.place_collider(col, np.eye(3), X[node], nrm[node], 0.006)
+    q = qs.solve(q0, col, pose, iterations=40, tolerance=0.0)  # linear rate ~0.75
+    dx = (sub.deform(q) - X).ravel()
+    G = C.rigid_modes(X, sc.mesh.lumped_masses(sc.material.density))
+    # the six rigid modes are held (linearised: translation and rotation about the COM)
+    assert np.abs(G @ dx).max() <= 1e-9 * np.abs(G).sum(axis=1).max() * np.abs(dx).max()
+    assert np.abs(dx).max() > 1e-3  # and the push did deform it
+    # equilibrium: the reduced gradient vanishes (elastic forces balance the contact)
+    el = ElasticModel(sc.mesh, sc.material)
+    ct = PenaltyContact(col, pose, 2e7, areas=qs.areas)
+    x = sub.deform(q)
+    g = sub.basis.T @ el.gradient(x) + qs.Bs.T @ ct.gradient(x[qs.surf]).ravel()
+    gc = qs.Bs.T @ ct.gradient(x[qs.surf]).ravel()
+    assert np.linalg.norm(qs.N.T @ g) < 1e-4 * np.linalg.norm(qs.N.T @ gc)
+    pen0 = ct.evaluate(X[qs.surf])[2].max()
+    assert ct.evaluate(x[qs.surf])[2].max() < pen0  # the object gave way
+
+
+def test_skeleton_candidates_are_joint_poses_within_limits():
+    from contact_deform.field import configurations as C
+    from contact_deform.scenes import build_scene
+
+    sc = build_scene("hand", "small")
+    Q = C.skeleton_candidates(sc, C.CandidateSettings(pose_candidates=5), np.random.default_rng(0))
+    assert Q.shape == (6, sc.subspace.n_dof)
+    F = np.stack([sc.subspace.frames(q) for q in Q])  # bones stay rigid: A is a rotation
+    A = F[:, :, :, :3]
+    assert np.allclose(A @ A.transpose(0, 1, 3, 2), np.eye(3), atol=1e-10)
+    rest = sc.skeleton.fk(np.clip(0.0, sc.skeleton.limits[:, 0], sc.skeleton.limits[:, 1]))
+    assert np.allclose(F[0], rest)

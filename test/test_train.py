@@ -105,6 +105,7 @@ def test_history_logs_named_loss_terms_and_split_is_by_configuration(trained):
     m = res.metrics
     assert m["n_val_samples"] == 50 and m["n_train_samples"] == 150  # 1 of 4 configurations
     assert 0 < m["reach"] < 0.2 and m["val"]["rel_l2"] < 0.05
+    assert 0.5 * AMP < m["max_displacement"] <= AMP * (1 + 1e-6)
     groups = np.array([s["config_index"] for s in train])
     val = split_groups(groups, 0.2, 0)
     assert not set(groups[val]) & set(groups[~val])
@@ -194,3 +195,9 @@ def test_cli_trains_from_a_sample_directory_and_records_the_command(tmp_path, mo
     assert main(["--data", str(data), "--out", str(tmp_path / "o.pt"), "--epochs", "2",
                  "--method", "object_space", "--no-progress"]) == 0
     assert load_predictor(tmp_path / "o.pt", scene).name == "object_space"
+    assert main(["--data", str(data), "--out", str(tmp_path / "d.pt"), "--epochs", "1",
+                 "--method", "dense", "--no-progress"]) == 0
+    assert not load_field(tmp_path / "d.pt", scene).config.sparse
+    scene.digest = lambda: "beef"  # the scene changed since the samples were made
+    assert main(["--data", str(data), "--out", str(tmp_path / "x.pt"), "--no-progress"]) == 2
+    assert not (tmp_path / "x.pt").exists()

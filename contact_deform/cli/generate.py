@@ -33,7 +33,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, help="seed of the plan")
     p.add_argument("--limit", type=int, help="solve at most this many samples in this run")
     p.add_argument("--retry-failed", action="store_true", help="solve failed samples again")
-    p.add_argument("--config", default=CONFIG_FILE, help="settings YAML (default config/generate.yaml)")
+    p.add_argument("--config", default=CONFIG_FILE,
+                   help="settings YAML (default config/generate.yaml)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--summary", help="also write the summary as JSON to this file")
     return p.parse_args(argv)

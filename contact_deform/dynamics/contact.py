@@ -159,49 +159,79 @@ class RadialField:
         return r, drdz
 
 
-class SurfaceContact:
-    """Contact energy on a subset A of the render points, for one substep.
+def _clamp(du: np.ndarray, J: np.ndarray | None, limit: float):
+    """Clamp |u| per point to ``limit`` (stability), with the exact Jacobian of the clamp
+    applied to J = dx/dx_s (identity plus du/dx_s). Returns du, J (copied where changed)."""
+    un = np.sqrt(np.einsum("ij,ij->i", du, du))
+    over = un > limit
+    if not over.any():
+        return du, J
+    sc = limit / un[over]
+    uh = du[over] / un[over, None]
+    if J is not None:
+        J = J.copy()
+        D = J[over] - np.eye(3)
+        J[over] = np.eye(3) + sc[:, None, None] * ((np.eye(3) - uh[:, :, None] * uh[:, None, :]) @ D)
+    du = du.copy()
+    du[over] *= sc[:, None]
+    return du, J
 
-    basis: PointBasis of the active points A; areas (|A|,) [m^2] lumped vertex areas;
-    stages: colliders in reach (``cand`` positions into A, ``W`` their weight rows).
+
+class SurfaceContact:
+    """Contact energy on the active render points A (within some collider's reach), for one
+    substep.
+
+    point_basis: the render surface's PointBasis; active (|A|,) render indices; xs0 (|A|, 3)
+    x_s at the substep's first iterate; areas (|A|,) [m^2]; stages: colliders in reach
+    (``cand``: positions into A, ``W``: their weight rows).
+
+    ``linearised``: each field is evaluated once here, at xs0 (with its Jacobian J0), and
+    x = x0 + J0 (x_s - xs0) afterwards -- one field evaluation per substep, and the Newton
+    solve minimises this (consistent) energy. The contact terms then run only on the points
+    within ``near`` [m] of a collider surface at xs0 (the others cannot touch within a
+    substep); the rest of A is displaced by ``final``.
     """
 
-    def __init__(self, basis: PointBasis, areas: np.ndarray,
-                 stages: list[ColliderStage], stiffness: float, taper_width: float,
-                 linearised: bool = False, hessian_rows: int = 0):
-        self.basis = basis
-        self.linearised = linearised  # field evaluated once per substep, then linearised
-        self.hessian_rows = hessian_rows  # > 0: GN Hessian from at most this many rows
-        self._lin = None
-        self.k_a = stiffness * areas  # (|A|,) [N/m]
+    def __init__(self, point_basis: PointBasis, active: np.ndarray, xs0: np.ndarray,
+                 areas: np.ndarray, stages: list[ColliderStage], stiffness: float,
+                 taper_width: float, linearised: bool = False, hessian_rows: int = 0,
+                 near: float = 0.01):
+        self.active = active
         self.stages = stages
         self.taper_width = taper_width
-        self.n_field_points = 0  # points evaluated by fields in the last call
-        self.last = None
+        self.linearised = linearised
+        self.hessian_rows = hessian_rows  # > 0: GN Hessian from at most this many rows
+        self.k_a = stiffness * areas  # (|A|,) [N/m]
+        lims = [st.limit for st in stages if st.field is not None]
+        self.limit = max(lims) if lims else np.inf  # |u| bound in the linearised path [m]
+        self.n_field_points = 0
+        self.xs0 = xs0
+        if linearised:
+            self.x0, self.J0, _ = self._field_at(xs0, True)
+            keep = np.zeros(len(active), bool)
+            for st in stages:
+                phi, _ = st.collider.sdf_world(st.pose, self.x0[st.cand])
+                keep[st.cand[phi < near]] = True
+            self.near = np.flatnonzero(keep)
+        else:
+            self.near = np.arange(len(active))
+        self.basis = point_basis.take(active[self.near])  # energy / gradient rows
+        pos = -np.ones(len(active), np.int64)
+        pos[self.near] = np.arange(len(self.near))
+        self.cand_near = []  # per stage: (positions into near, the same into the stage's cand)
+        for st in stages:
+            pn = pos[st.cand]
+            ok = pn >= 0
+            self.cand_near.append(pn[ok])
+        self.x_last = None
+        self.umax = 0.0
 
-    def displaced(self, q: np.ndarray, grad: bool):
-        """x (|A|, 3) world, J (|A|, 3, 3) dx/dx_s (None unless grad), max |u| [m].
-
-        ``linearised``: the field is evaluated (with its Jacobian) at the first state asked
-        for in this substep, q0, and x = x(q0) + J0 (x_s(q) - x_s(q0)) afterwards: one field
-        evaluation per substep; the Newton solve minimises this consistent energy."""
-        if not self.linearised:
-            return self._exact(q, grad)
-        xs = self.basis.apply(q)
-        if self._lin is None:
-            x0, J0, _ = self._exact(q, True, xs)
-            self._lin = (xs, x0, J0)
-        xs0, x0, J0 = self._lin
-        x = x0 + np.einsum("pij,pj->pi", J0, xs - xs0)
-        du = x - xs
-        umax = float(np.sqrt(np.max(np.einsum("ij,ij->i", du, du)))) if len(du) else 0.0
-        return x, J0, umax
-
-    def _exact(self, q: np.ndarray, grad: bool, xs: np.ndarray | None = None):
-        xs = self.basis.apply(q) if xs is None else xs
+    # ---- the displaced points ----------------------------------------------------------
+    def _field_at(self, xs: np.ndarray, grad: bool):
+        """x (|A|, 3) = xs + sum_c u_c, J (|A|, 3, 3) dx/dxs (None unless grad), max |u|,
+        for xs (|A|, 3) at the active points (exact field evaluations)."""
         x = xs.copy()
         J = np.broadcast_to(np.eye(3), (len(xs), 3, 3)).copy() if grad else None
-        umax = 0.0
         nf = 0
         for st in self.stages:
             if st.field is None:
@@ -216,9 +246,10 @@ class SurfaceContact:
             # every candidate is evaluated (its weight rows were sliced once per substep);
             # outside the reach the taper is exactly zero
             r, drdz = st.field.evaluate(zc, st.W, grad=grad)
-            r, drdz = r[live], (drdz[live] if grad else None)
+            nf += len(zc)
+            r = np.asarray(r[live], np.float64)
+            drdz = np.asarray(drdz[live], np.float64) if grad else None
             idx = st.cand[live]
-            nf += len(idx)
             rn = np.linalg.norm(r, axis=1)
             over = rn > st.limit
             if over.any():  # clamp implausible outputs (stability), exact Jacobian of the clamp
@@ -229,43 +260,67 @@ class SurfaceContact:
                     drdz[over] = sc[:, None, None] * (Pm @ drdz[over])
                 r[over] = r[over] * sc[:, None]
             sl = s[live]
-            u = sl[:, None] * (r @ R.T)  # world
-            x[idx] += u  # idx unique within one collider
-            umax = max(umax, float(np.sqrt(np.max(np.einsum("ij,ij->i", u, u)))))
+            x[idx] += sl[:, None] * (r @ R.T)  # world; idx unique within one collider
             if grad:
-                # z-derivative, in world: R drdz R^T, plus the taper's: (R r) s' (R n0)^T
+                # z-derivative, in world: R drdz R^T, plus the taper's: (R r) s' (d|z|/dx_s)^T
                 Jr = R @ drdz @ R.T  # (p, 3, 3)
-                nw = (zc[live] / np.maximum(dist[live], 1e-12)[:, None]) @ R.T  # d|z|/dx_s
+                nw = (zc[live] / np.maximum(dist[live], 1e-12)[:, None]) @ R.T
                 J[idx] += sl[:, None, None] * Jr + (ds[live, None] * (r @ R.T))[:, :, None] * nw[:, None, :]
-        self.n_field_points = nf
-        return x, J, umax
+        self.n_field_points = max(self.n_field_points, nf)
+        du = x - xs
+        un = np.einsum("ij,ij->i", du, du)
+        return x, J, float(np.sqrt(un.max(initial=0.0)))
 
+    def _linear(self, xs: np.ndarray, rows, grad: bool):
+        """Linearised x (and J) at rows of A for xs (len(rows), 3)."""
+        J0 = self.J0[rows]
+        du = (self.x0[rows] - self.xs0[rows]) + np.einsum("pij,pj->pi", J0 - np.eye(3),
+                                                         xs - self.xs0[rows])
+        du, J = _clamp(du, J0 if grad else None, self.limit)
+        return xs + du, J
+
+    def final(self, xs_active: np.ndarray) -> np.ndarray:
+        """(|A|, 3) displaced active points for their x_s (|A|, 3) at the solved state."""
+        if self.linearised:
+            x, _ = self._linear(xs_active, slice(None), False)
+        else:
+            x = self._field_at(xs_active, False)[0]
+        du = x - xs_active
+        self.umax = float(np.sqrt(np.einsum("ij,ij->i", du, du).max(initial=0.0)))
+        self.x_last = x
+        return x
+
+    # ---- energy ----------------------------------------------------------------------
     def energy(self, q: np.ndarray, grad: bool = False):
         """E [J]; with grad also g (d,) and the Gauss-Newton Hessian H (d, d)."""
-        x, J, umax = self.displaced(q, grad)
+        xs = self.basis.apply(q)  # (|near|, 3)
+        if self.linearised:
+            x, J = self._linear(xs, self.near, grad)
+        else:
+            x, J, _ = self._field_at(xs, grad)
         E = 0.0
         gx = np.zeros_like(x) if grad else None
         hit_rows, hit_n, hit_k = [], [], []
-        for st in self.stages:
-            xc = x[st.cand]
-            phi, n = st.collider.sdf_world(st.pose, xc)
+        for st, cn in zip(self.stages, self.cand_near):
+            if len(cn) == 0:
+                continue
+            phi, n = st.collider.sdf_world(st.pose, x[cn])
             pen = np.minimum(phi, 0.0)
-            ka = self.k_a[st.cand]
+            ka = self.k_a[self.near[cn]]
             E += 0.5 * float(ka @ (pen * pen))
             if grad:
                 hit = pen < 0
-                ih = st.cand[hit]
+                ih = cn[hit]
                 gx[ih] += (ka[hit] * pen[hit])[:, None] * n[hit]
                 hit_rows.append(ih)
                 hit_n.append(n[hit])
                 hit_k.append(ka[hit])
-        self.last = (x, umax)
         if not grad:
             return E
         gs = np.einsum("pji,pj->pi", J, gx)  # J^T g_x
         g = self.basis.grad(gs)
+        d = self.basis.n_dof
         if not hit_rows:
-            d = self.basis.n_dof
             return E, g, np.zeros((d, d))
         rows, nn, kk = np.concatenate(hit_rows), np.concatenate(hit_n), np.concatenate(hit_k)
         if self.hessian_rows and len(rows) > self.hessian_rows:
@@ -278,11 +333,11 @@ class SurfaceContact:
         return E, g, self.basis.gram(rows, m[:, :, None])
 
     def report(self, names: list[str]) -> dict[str, ContactInfo]:
-        """Per-collider ContactInfo at the last evaluated state."""
+        """Per-collider ContactInfo at the state of the last ``final``."""
         out = {n: ContactInfo() for n in names}
-        if self.last is None:
+        if self.x_last is None:
             return out
-        x = self.last[0]
+        x = self.x_last
         for st in self.stages:
             xc = x[st.cand]
             phi, n = st.collider.sdf_world(st.pose, xc)

@@ -24,7 +24,7 @@ class SimConfig:
     damping_stiffness: float = 0.002
     gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)
     kinematic_bones: bool = False
-    bone_spring_frequency: float = 30.0
+    bone_spring_frequency: float = 60.0
     tether_frequency: float = 0.0
     field_linearised: bool = True
     contact_hessian_rows: int = 256

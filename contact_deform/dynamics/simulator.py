@@ -59,8 +59,9 @@ class StepResult:
     step_seconds: float
     contacts: dict[str, ContactInfo]
     max_displacement: float
-    field_points: int = 0
+    field_points: int = 0  # points the fields were evaluated at
     newton_iterations: int = 0
+    cpu_seconds: float = 0.0  # thread CPU time of step() [s] (robust on a shared machine)
 
 
 def _vertex_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
@@ -209,7 +210,7 @@ class Simulator:
     # ---- the step -------------------------------------------------------------------------
     def step(self) -> StepResult:
         """Advance one frame of ``config.dt`` (see the module docstring for recovery)."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         cfg = self.config
         state = (self.q.copy(), self.v.copy())
         attempts = [(cfg.substeps, True, False), (cfg.substeps * cfg.recovery_substeps, True, True),
@@ -240,7 +241,8 @@ class Simulator:
         self._prev_target = self.q_target.copy()
         self.t += cfg.dt
         return StepResult(verts.copy() if ok else verts, self.t, ok, bool(recovered),
-                          bool(fallback or not ok), time.perf_counter() - t0, contacts, umax, nf, nit)
+                          bool(fallback or not ok), time.perf_counter() - t0, contacts, umax, nf, nit,
+                          time.thread_time() - c0)
 
     def _advance(self, n_sub: int, use_fields: bool):
         """Run n_sub substeps from (self.q, self.v); None if the result is not acceptable."""
@@ -263,14 +265,17 @@ class Simulator:
         umax, nf = 0.0, 0
         contacts = {n: ContactInfo() for n in self.collider_names}
         if contact is not None:
-            x_A, umax = contact.last
-            xs[contact.active] = x_A
-            nf = contact.n_field_points
+            xs[contact.active] = contact.final(xs[contact.active])
+            umax, nf = contact.umax, contact.n_field_points
             contacts = contact.report(self.collider_names)
         # plausibility (Sec. 4 "stability is part of the method")
         if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(self.v))):
             return None
-        if np.max(np.abs(xs - self.vertices)) > cfg.max_vertex_step:
+        allowed = cfg.max_vertex_step
+        dq_t = self.q_target - self._prev_target
+        if np.any(dq_t):  # commanded (joint target) motion is not implausible by itself
+            allowed += float(np.abs(self.B_surf @ dq_t).max())
+        if np.max(np.abs(xs - self.vertices)) > allowed:
             return None
         if 0.5 * self.v @ self.M @ self.v > cfg.max_kinetic_energy:
             return None
@@ -314,11 +319,10 @@ class Simulator:
             if st.field is not None:
                 st.W = self.W_surf[st.cand]
             st.cand = np.searchsorted(active, st.cand)
-        sc = SurfaceContact(self.point_basis.take(active), self.areas[active], stages,
-                            cfg.contact_stiffness, cfg.taper_width,
-                            linearised=cfg.field_linearised, hessian_rows=cfg.contact_hessian_rows)
-        sc.active = active
-        return sc
+        return SurfaceContact(self.point_basis, active, xs[active], self.areas[active], stages,
+                              cfg.contact_stiffness, cfg.taper_width,
+                              linearised=cfg.field_linearised,
+                              hessian_rows=cfg.contact_hessian_rows, near=cfg.reach_margin)
 
     def _limit(self, fld) -> float:
         if fld is None:
@@ -372,10 +376,8 @@ class Simulator:
         refresh = [self._He is None or every <= 1 or self._n_substeps % every == 0]
         self._n_substeps += 1
         it = 0
-        last_eval_at_q = False
         for it in range(1, cfg.newton_iterations + 1):
             E, g, H = total(q, True)
-            last_eval_at_q = True
             if not np.isfinite(E):
                 return None, contact, it
             gf = g[free]
@@ -397,11 +399,9 @@ class Simulator:
                 qn = q.copy()
                 qn[free] += alpha * dx
                 En = total(qn, False)
-                last_eval_at_q = False
                 if np.isfinite(En) and En <= E - 1e-4 * alpha * dec:
                     q = qn
                     accepted = True
-                    last_eval_at_q = True
                     break
                 alpha *= 0.5
             if not accepted:
@@ -409,8 +409,6 @@ class Simulator:
                     refresh[0] = True
                     continue
                 break
-        if contact is not None and not last_eval_at_q:
-            contact.energy(q)  # so contact.last describes the returned state
         if not np.all(np.isfinite(q)):
             return None, contact, it
         return q, contact, it

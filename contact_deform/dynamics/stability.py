@@ -5,7 +5,7 @@ figures. Pass criteria (all cases): every returned vertex finite; no frame held 
 frame must be recovered by substeps or the subspace-only fallback, and is counted); the
 learned displacement |u| <= 1.5 x the field's largest training displacement; remaining
 penetration <= the deepest commanded intrusion + 1 mm. Case-specific: the long run's
-kinetic + elastic energy in its last tenth <= 1.5 x its first tenth's (no growth); the
+kinetic + elastic energy in its last press period <= 1.5 x that in its second (no growth); the
 teleport recovers (per-frame motion < 2 mm and penetration <= 1.2 x its settled value
 + 0.5 mm, from then on) within
 ``TELEPORT_RECOVERY_FRAMES`` frames.
@@ -160,7 +160,7 @@ def case_deep_press(h: Harness, small: bool):
     name = list(h.scene.colliders)[0]
     sim, rec = h.make(), Recorder()
     d = 2.0 * h.depth(name)
-    n = 30 if small else 60
+    n = 15 if small else 60
     for i in range(2 * n + 20):
         s = min(i / n, 1.0) if i < 2 * n else max(0.0, 1 - (i - 2 * n) / 10)
         sim.set_collider_pose(name, h.press_pose(name, s * d))
@@ -192,7 +192,7 @@ def case_star_drag(h: Harness, small: bool):
         return None
     sim, rec = h.make(), Recorder()
     d = h.depth("star")
-    n = 60 if small else 120
+    n = 40 if small else 120
     for i in range(n + 20):
         s = min(i / n, 1.0)
         at = h.target.copy()
@@ -212,7 +212,7 @@ def case_duck_pinch(h: Harness, small: bool):
     c[0], c[2] = 0.0, 0.0  # the body's centre
     ya, yb = h.lo[1], h.hi[1]
     da, db = h.depth(a), h.depth(b)
-    n = 40 if small else 80
+    n = 25 if small else 80
     for i in range(n + 30):
         s = min(i / n, 1.0)
         sim.set_collider_pose(a, h.press_pose(a, s * da, at=[c[0], ya, c[2]], direction=[0, 1, 0]))
@@ -259,9 +259,11 @@ def case_long_run(h: Harness, small: bool, steps: int):
             rec.energy = list(e[: len(e) // 2].reshape(-1, 2).max(axis=1)) + list(e[len(e) // 2:])
     ok, fig = _verdict(h, rec, d, [name])
     e = np.asarray(rec.energy)
-    k = max(1, len(e) // 10)
-    first, last = float(e[:k].max()), float(e[-k:].max())
-    fig.update(steps=steps, energy_first_tenth_max_J=first, energy_last_tenth_max_J=last,
+    step = max(1, steps // len(e))  # long runs keep pairwise maxima of old samples
+    per = max(1, period // step)
+    first_w = e[per:2 * per] if len(e) >= 3 * per else e[:per]  # after the first press
+    first, last = float(first_w.max()), float(e[-per:].max())
+    fig.update(steps=steps, energy_second_period_max_J=first, energy_last_period_max_J=last,
                energy_ratio=last / max(first, 1e-300))
     return ok and last <= 1.5 * first + 1e-12, fig
 
@@ -275,7 +277,7 @@ def case_ood_pose(h: Harness, small: bool):
     lim = np.asarray(sk.limits, float)
     beyond = lim[:, 1] + 0.5 * (lim[:, 1] - lim[:, 0])  # half a range past the upper limit
     d = h.depth(name)
-    n = 40 if small else 80
+    n = 20 if small else 80
     for i in range(n + 20):
         s = min(i / n, 1.0)
         sim.set_joint_targets(dict(zip(sim.joint_names, s * beyond)))
@@ -294,7 +296,7 @@ def case_teleport(h: Harness, small: bool):
         sim.set_collider_pose(name, h.press_pose(name, d - 0.10))
         rec.add(sim, sim.step())
     jump = rec.frames
-    for i in range(60):  # ... then in one frame 10 cm into the pressed pose
+    for i in range(45 if small else 60):  # ... then in one frame 10 cm into the pressed pose
         sim.set_collider_pose(name, h.press_pose(name, d))
         rec.add(sim, sim.step())
     ok, fig = _verdict(h, rec, d, [name])

@@ -81,18 +81,17 @@ class PenaltyContact:
         return H
 
     def all_terms(self, x: np.ndarray):
-        """(E, g (k, 3), H (k, 3, 3), pen (k,)) in one signed-distance evaluation
-        (Gauss-Newton Hessian; use ``hessian_blocks`` for the curvature term)."""
+        """(E, g (k, 3), H_gn (k, 3, 3), H_full (k, 3, 3), pen (k,)) in one evaluation:
+        Gauss-Newton blocks (PSD) and the blocks with the curvature term if enabled (else
+        the same array)."""
         x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
         phi, n, pen = self.evaluate(x)
         ka = self.k * self._a(len(pen))
         E = 0.5 * float(ka @ (pen * pen))
         g = -(ka * pen)[:, None] * n
-        if self.curvature:
-            H = self.hessian_blocks(x)
-        else:
-            H = (ka * (pen > 0))[:, None, None] * n[:, :, None] * n[:, None, :]
-        return E, g, H, pen
+        H = (ka * (pen > 0))[:, None, None] * n[:, :, None] * n[:, None, :]
+        H_full = self.hessian_blocks(x) if self.curvature else H
+        return E, g, H, H_full, pen
 
 
 def surface_areas(nodes: np.ndarray, faces: np.ndarray, n_nodes: int | None = None) -> np.ndarray:

@@ -31,6 +31,9 @@ _EPS3 = np.zeros((3, 3, 3))
 _EPS3[0, 1, 2] = _EPS3[1, 2, 0] = _EPS3[2, 0, 1] = 1.0
 _EPS3[0, 2, 1] = _EPS3[2, 1, 0] = _EPS3[1, 0, 2] = -1.0
 
+# d^2 det / dF_ab dF_cd = sum_ef eps_ace eps_bdf F_ef, as a (81, 9) map from vec(F)
+_HJ_MAP = np.einsum("ace,bdf->abcdef", _EPS3, _EPS3).reshape(81, 9)
+
 # Twist / flip mode matrices in the SVD frame, and the sigma index each one scales with.
 _S2 = 1.0 / np.sqrt(2.0)
 _TWIST = np.zeros((3, 3, 3))
@@ -78,10 +81,12 @@ class StableNeoHookean:
         P = mu * F + c[:, None, None] * G
         if not hessian:
             return psi, P, None
+        if project == "both":  # (exact, clamped) from one eigensystem
+            return psi, P, self._projected_hessian(F, c, "both")
         if project:
             return psi, P, self._projected_hessian(F, c, "abs" if project == "abs" else "clamp")
         g = G.reshape(-1, 9)
-        HJ = np.einsum("ace,bdf,mef->mabcd", _EPS3, _EPS3, F).reshape(-1, 9, 9)
+        HJ = (F.reshape(-1, 9) @ _HJ_MAP.T).reshape(-1, 9, 9)
         H = mu * np.eye(9) + lm * g[:, :, None] * g[:, None, :] + c[:, None, None] * HJ
         return psi, P, H
 
@@ -107,6 +112,7 @@ class StableNeoHookean:
         lam[:, :3] = ls
         lam[:, 3:6] = mu + c[:, None] * s
         lam[:, 6:9] = mu - c[:, None] * s
+        lam_neg = np.minimum(lam, 0.0) if mode == "both" else None
         if mode == "abs":
             np.abs(lam, out=lam)
         else:
@@ -117,7 +123,14 @@ class StableNeoHookean:
         modes[:, 3:6] = _TWIST
         modes[:, 6:9] = _FLIP
         Q = (U[:, None] @ modes @ Vt[:, None]).reshape(m, 9, 9)  # (m, mode, vecF)
-        return np.einsum("mki,mk,mkj->mij", Q, lam, Q, optimize=True)
+        Hp = (Q.transpose(0, 2, 1) * lam[:, None, :]) @ Q
+        if mode != "both":
+            return Hp
+        neg = np.flatnonzero(lam_neg.min(axis=1) < 0)  # only indefinite elements differ
+        H = Hp.copy()
+        Qn = Q[neg]
+        H[neg] += (Qn.transpose(0, 2, 1) * lam_neg[neg][:, None, :]) @ Qn
+        return H, Hp
 
 
 class ElasticModel:
@@ -214,17 +227,25 @@ class ElasticModel:
         ge = self.element_gradients(x)
         return np.bincount(self.dofs.ravel(), weights=ge.ravel(), minlength=3 * self.n)
 
-    def energy_gradient_hessian(self, x: np.ndarray, project: bool = True):
-        """(E, g (3n,), H data on the pattern (nnz,)) in one pass over the elements."""
+    def energy_gradient_hessian(self, x: np.ndarray, project=True):
+        """(E, g (3n,), H data on the pattern (nnz,)) in one pass over the elements.
+        project: False | True ("clamp") | "abs" | "both" (then the data is a tuple
+        (exact, clamped), both from one analytic eigensystem)."""
         F = self.deformation_gradients(x)
         psi, P, dPdF = self.law.terms(F, project=project)
-        k = len(F)
         f = self.D @ P.transpose(0, 2, 1)
         g = np.bincount(self.dofs.ravel(), weights=(self.wvol[:, None] * f.reshape(-1, 12)).ravel(),
                         minlength=3 * self.n)
-        Ke = self._element_stiffness(dPdF)  # (k, 12, 12)
-        data = np.bincount(self._coo_to_csr, weights=Ke.ravel(), minlength=self.nnz)
+        if project == "both":
+            data = tuple(self._assemble(h) for h in dPdF)
+        else:
+            data = self._assemble(dPdF)
         return float(self.wvol @ psi), g, data
+
+    def _assemble(self, dPdF: np.ndarray) -> np.ndarray:
+        """(nnz,) CSR data of sum_e K_e (one bincount through the precomputed COO->CSR map)."""
+        Ke = self._element_stiffness(dPdF)  # (k, 12, 12)
+        return np.bincount(self._coo_to_csr, weights=Ke.ravel(), minlength=self.nnz)
 
     def _element_stiffness(self, dPdF: np.ndarray) -> np.ndarray:
         """(k, 12, 12) K_{va,wc} = w V sum_bd D_vb dPdF[ab,cd] D_wd."""

@@ -140,8 +140,11 @@ def projected_pcg(A: sp.spmatrix, b: np.ndarray, S, M, rtol: float, atol: float,
     """Solve S A S x = S b, x in range(S), by filtered PCG (Ascher & Boxerman 2003).
 
     A (N, N) SPD on null(C^T); S the projector; M the preconditioner (callable).
-    Stops when ||S(b - A x)|| <= max(rtol ||S b||, atol). Returns (x (N,), iterations,
-    final residual norm)."""
+    Stops when ||S(b - A x)|| <= max(rtol ||S b||, atol). A may be indefinite (the exact
+    Hessian far from equilibrium): on a direction of non-positive curvature CG stops and
+    returns the current iterate, or the preconditioned residual if that is still zero
+    (truncated Newton-CG, Steihaug 1983: both are descent directions for -b = gradient).
+    Returns (x (N,), iterations, final residual norm)."""
     x = np.zeros_like(b) if x0 is None else S(x0)
     r = S(b - A @ x) if x0 is not None else S(b)
     rn = np.linalg.norm(r)
@@ -155,7 +158,9 @@ def projected_pcg(A: sp.spmatrix, b: np.ndarray, S, M, rtol: float, atol: float,
     for it in range(1, maxiter + 1):
         q = S(A @ p)
         pq = float(p @ q)
-        if not pq > 0:  # not positive definite along p (should not happen with PSD projection)
+        if not pq > 0:  # negative curvature: truncate
+            if it == 1 and x0 is None:
+                x = p.copy()
             break
         alpha = rz / pq
         x += alpha * p

@@ -42,7 +42,7 @@ from .contact import PenaltyContact, surface_areas
 from .elastic import ElasticModel
 from .material import Material
 from .pcg import (BlockJacobiPreconditioner, LUPreconditioner, NullSpaceProjector,
-                  SchurPreconditioner, factor_spd, projected_pcg)
+                  SchurPreconditioner, projected_pcg)
 
 
 _PROJECT = {"clamp": True, "abs": "abs", "none": False}
@@ -59,14 +59,16 @@ class SolverSettings:
     cg_rtol: float = 1e-3  # inexact Newton: relative CG residual (also capped below)
     cg_max_iterations: int = 300
     preconditioner: str = "schur"  # schur | lu | jacobi (null-space PCG)
+    hessian: str = "exact"  # exact: CG on the exact Hessian, preconditioned by the PSD-projected
+    #                         one (truncated on negative curvature); projected: both projected
     projection: str = "clamp"  # element Hessian PSD filter: clamp | abs (elastic.py)
     precond_shift: float = 1e-8  # relative diagonal shift of factored Hessians (rigid modes)
-    refactor_cg_iterations: int = 0  # reuse the preconditioner while the last CG took at
+    refactor_cg_iterations: int = 30  # reuse the preconditioner while the last CG took at
     #                                   most this many iterations (0: refactor every time)
     penalty: float | None = None  # penalty stiffness k [Pa/m]; None: penalty_scale * E / h
     penalty_scale: float = 100.0
     area_weighted: bool = True  # a_i = lumped rest surface area; False: a_i = 1, k in N/m
-    curvature: bool = False  # add the collider-curvature term to the contact Hessian
+    curvature: bool = True  # add the collider-curvature term to the contact Hessian operator
     load_steps: int = 1  # split a single pose into this many depth steps (warm-started)
     ls_c1: float = 1e-4  # Armijo constant of the backtracking line search
     ls_shrink: float = 0.5
@@ -166,27 +168,81 @@ class ContactProblem:
         return self.elastic.energy(x) + self.contact.energy(x[self.contact_nodes])
 
     def evaluate(self, d: np.ndarray):
-        """(E, g (N_f,), A (N_f, N_f) csr PSD, contact forces (s, 3), penetration (s,),
-        f_scale): f_scale = sum of nodal |contact force| + sum of nodal |elastic force| on the
-        free dofs (the force magnitude the convergence criterion is relative to)."""
+        """(E, g (N_f,), A (N_f, N_f) csr operator, A_pre (N_f, N_f) csr PSD for the
+        preconditioner (a callable building it on demand in "exact" mode), contact forces (s, 3), penetration (s,), f_scale): f_scale = sum of
+        nodal |contact force| + sum of nodal |elastic force| on the free dofs (the force
+        magnitude the convergence criterion is relative to)."""
+        st = self.settings
         x = self.positions(d)
-        Ee, ge, data = self.elastic.energy_gradient_hessian(x, project=_PROJECT[self.settings.projection])
-        Ec, gc, Hc, pen = self.contact.all_terms(x[self.contact_nodes])
+        exact = st.hessian == "exact"
+        Ee, ge, d_op = self.elastic.energy_gradient_hessian(
+            x, project=False if exact else _PROJECT[st.projection])
+        Ec, gc, Hgn, Hfull, pen = self.contact.all_terms(x[self.contact_nodes])
         ge_free = np.zeros(3 * self.n)
         ge_free[self.free] = ge[self.free]
         f_scale = max(float(np.linalg.norm(gc, axis=1).sum())
                       + float(np.linalg.norm(ge_free.reshape(-1, 3), axis=1).sum()), self.f_floor)
         cdofs = (3 * self.contact_nodes[:, None] + np.arange(3)).ravel()
         ge[cdofs] += gc.ravel()
-        data[self.diag_pos] += Hc
-        A = sp.csr_matrix((data[self.sel], self.r_indices, self.r_indptr),
-                          shape=(self.n_free, self.n_free))
-        return Ee + Ec, ge[self.free], A, -gc, pen, f_scale
+        d_op[self.diag_pos] += Hfull if exact else Hgn
+        A = self._reduced(d_op)
+        if exact:  # the PSD matrix is assembled only when a preconditioner is (re)built
+            def A_pre():
+                _, _, d_pre = self.elastic.energy_gradient_hessian(x, project=_PROJECT[st.projection])
+                d_pre[self.diag_pos] += Hgn
+                return self._reduced(d_pre)
+        else:
+            A_pre = A
+        return Ee + Ec, ge[self.free], A, A_pre, -gc, pen, f_scale
+
+    def _reduced(self, data: np.ndarray) -> sp.csr_matrix:
+        return sp.csr_matrix((data[self.sel], self.r_indices, self.r_indptr),
+                             shape=(self.n_free, self.n_free))
+
+
+class LinearSolver:
+    """Newton-step solves: filtered PCG (S = projector, or identity for the full solve) on
+    the operator A, preconditioned from A_pre; the preconditioner may be kept across Newton
+    iterations and solves while CG stays cheap (``refactor_cg_iterations``)."""
+
+    def __init__(self, settings: SolverSettings, S=None, C=None):
+        self.s = settings
+        self.S = S if S is not None else (lambda v: v)
+        self.C = C
+        self.M = None
+        self.last_cg = np.inf
+        self.factorizations = 0
+
+    def _make(self, A_pre):
+        """A_pre: the PSD matrix (N_f, N_f), or a callable returning it (built on demand)."""
+        if callable(A_pre):
+            A_pre = A_pre()
+        p, shift = self.s.preconditioner, self.s.precond_shift
+        self.factorizations += 1
+        if p == "jacobi":
+            return BlockJacobiPreconditioner(A_pre)
+        if p == "schur" and self.C is not None:
+            return SchurPreconditioner(A_pre, self.C, shift)
+        return LUPreconditioner(A_pre, shift)
+
+    def __call__(self, A, A_pre, b, rtol, atol):
+        s = self.s
+        reuse = (self.M is not None and s.refactor_cg_iterations > 0
+                 and self.last_cg <= s.refactor_cg_iterations)
+        if not reuse:
+            self.M = self._make(A_pre)
+        x, it, rn = projected_pcg(A, b, self.S, self.M, rtol, atol, s.cg_max_iterations)
+        if reuse and it >= s.cg_max_iterations:  # the lagged preconditioner failed: refresh
+            self.M = self._make(A_pre)
+            x, it2, rn = projected_pcg(A, b, self.S, self.M, rtol, atol, s.cg_max_iterations)
+            it += it2
+        self.last_cg = it
+        return x, it
 
 
 def _newton(prob: ContactProblem, d: np.ndarray, linear_solve, project, s: SolverSettings):
     """Projected Newton with Armijo backtracking. Returns (d, stats dict)."""
-    E, g, A, fc, pen, f_scale = prob.evaluate(d)
+    E, g, A, A_pre, fc, pen, f_scale = prob.evaluate(d)
     it = cg_total = 0
     converged = False
     res = np.inf
@@ -198,7 +254,8 @@ def _newton(prob: ContactProblem, d: np.ndarray, linear_solve, project, s: Solve
             it -= 1
             break
         # inexact Newton: the CG tolerance tightens with the residual
-        p, cg_it = linear_solve(A, -gp, min(s.cg_rtol, 0.1 * res), 0.1 * s.newton_rtol * f_scale)
+        p, cg_it = linear_solve(A, A_pre, -gp, min(s.cg_rtol, 0.1 * res),
+                                0.1 * s.newton_rtol * f_scale)
         cg_total += cg_it
         slope = float(g @ p)
         if not slope < 0:  # not a descent direction: fall back to the projected gradient
@@ -214,7 +271,7 @@ def _newton(prob: ContactProblem, d: np.ndarray, linear_solve, project, s: Solve
             break
         step = alpha * p
         d = d + step
-        E, g, A, fc, pen, f_scale = prob.evaluate(d)
+        E, g, A, A_pre, fc, pen, f_scale = prob.evaluate(d)
         small_step = np.abs(step).max() <= s.newton_xtol * prob.h
         if small_step:
             gp = project(g)
@@ -276,20 +333,15 @@ def solve_full(mesh: TetMesh, material: Material, collider: Collider, pose,
     prob = ContactProblem(el, free_dof_mask(mesh.n_nodes, fixed_nodes, fixed_dofs), s)
     x_base = mesh.nodes if x0 is None else np.asarray(x0, dtype=np.float64).reshape(-1, 3)
     d = np.zeros(prob.n_free)
-    n_fact = [0]
-
-    def direct(A, b, rtol, atol):
-        n_fact[0] += 1
-        return factor_spd(A, s.precond_shift).solve(b), 0
-
+    lin = LinearSolver(s)
     total_it = total_cg = 0
     for p in _as_path(collider, pose, mesh.nodes[mesh.surface_nodes], s):
         prob.set_contact(x_base, collider, p)
-        d, st = _newton(prob, d, direct, lambda v: v, s)
+        d, st = _newton(prob, d, lin, lambda v: v, s)
         total_it += st["iterations"]
         total_cg += st["cg"]
     st.update(iterations=total_it, cg=total_cg)
-    res = _result(prob, d, st, t0, n_fact[0])
+    res = _result(prob, d, st, t0, lin.factorizations)
     res.d = res.x - mesh.nodes  # full solve: displacement from the rest shape
     return res
 
@@ -322,44 +374,25 @@ class NullSpaceSolver:
         self.C = basis[self.prob.free]  # (N_f, k): U^T d = C^T d_free since d = 0 elsewhere
         self.S = NullSpaceProjector(self.C)
         self._kkt_C = None
-        self._M = None  # lagged preconditioner (kept across solves when allowed)
-        self._last_cg = np.inf
+        self.linear = LinearSolver(self.settings, self.S, self.C)  # keeps its preconditioner
 
-    def _make_preconditioner(self, A):
-        p = self.settings.preconditioner
-        shift = self.settings.precond_shift
-        if p == "schur":
-            return SchurPreconditioner(A, self.C, shift)
-        if p == "lu":
-            return LUPreconditioner(A, shift)
-        return BlockJacobiPreconditioner(A)
-
-    def _pcg_solve(self, A, b, rtol, atol, counter):
-        s = self.settings
-        reuse = (self._M is not None and s.refactor_cg_iterations > 0
-                 and self._last_cg <= s.refactor_cg_iterations)
-        if not reuse:
-            self._M = self._make_preconditioner(A)
-            counter[0] += 1
-        x, it, rn = projected_pcg(A, b, self.S, self._M, rtol, atol, s.cg_max_iterations)
-        if reuse and rn > max(rtol * np.linalg.norm(b), atol):  # lagged one failed: refresh
-            self._M = self._make_preconditioner(A)
-            counter[0] += 1
-            x, it2, rn = projected_pcg(A, b, self.S, self._M, rtol, atol, s.cg_max_iterations)
-            it += it2
-        self._last_cg = it
-        return x, it
-
-    def _kkt_solve(self, A, b, rtol, atol, counter):
+    def _kkt_solve(self, A, A_pre, b, rtol, atol):
+        """Direct KKT solve [[A, C], [C^T, 0]] (p, lambda) = (b, 0); the projected Hessian is
+        used where the exact one gives no descent direction."""
         if self._kkt_C is None:  # independent constraint columns (range of C)
             Ginv = self.S.Ginv
             Cr = self.C @ Ginv.V if Ginv.V is not None else self.C
             self._kkt_C = sp.csr_matrix(Cr)
         Cr = self._kkt_C
-        K = sp.bmat([[A, Cr], [Cr.T, None]], format="csc")
-        counter[0] += 1
-        sol = spl.splu(K).solve(np.concatenate([b, np.zeros(Cr.shape[1])]))
-        return sol[: len(b)], 0
+        rhs = np.concatenate([b, np.zeros(Cr.shape[1])])
+        for M in (A, A_pre):
+            M = M() if callable(M) else M
+            K = sp.bmat([[M, Cr], [Cr.T, None]], format="csc")
+            self.linear.factorizations += 1
+            p = spl.splu(K).solve(rhs)[: len(b)]
+            if float(b @ p) > 0:  # descent: -g . p < 0 with b = -S g
+                break
+        return p, 0
 
     def solve(self, x_s: np.ndarray, collider: Collider, pose, d0=None) -> FemResult:
         """x_s: (n, 3) subspace positions (world); pose: a Pose or a load path of poses;
@@ -369,17 +402,16 @@ class NullSpaceSolver:
         x_s = np.asarray(x_s, dtype=np.float64).reshape(-1, 3)
         d = np.zeros(prob.n_free) if d0 is None else \
             self.S(np.asarray(d0, dtype=np.float64).ravel()[prob.free])
-        counter = [0]
-        lin = self._pcg_solve if self.method == "pcg" else self._kkt_solve
+        f0 = self.linear.factorizations
+        lin = self.linear if self.method == "pcg" else self._kkt_solve
         total_it = total_cg = 0
         for p in _as_path(collider, pose, x_s[self.mesh.surface_nodes], self.settings):
             prob.set_contact(x_s, collider, p)
-            d, st = _newton(prob, d, lambda A, b, r, a: lin(A, b, r, a, counter), self.S,
-                            self.settings)
+            d, st = _newton(prob, d, lin, self.S, self.settings)
             total_it += st["iterations"]
             total_cg += st["cg"]
         st.update(iterations=total_it, cg=total_cg)
-        return _result(prob, d, st, t0, counter[0], self.S.violation(d))
+        return _result(prob, d, st, t0, self.linear.factorizations - f0, self.S.violation(d))
 
     def solve_sequence(self, x_s: np.ndarray, collider: Collider, poses: Sequence[Pose],
                        d0=None) -> list[FemResult]:

@@ -7,7 +7,10 @@ object and slides along it, and at each step the subspace state q minimises
 
     E(q) = E_elastic(B q + o) + E_contact(B q + o)        (x = B q + o, Section 3.1)
 
-over the free dofs (Newton on the dense D x D reduced Hessian B^T H B). Every step's
+over the free dofs (Newton on the dense D x D reduced Hessian B^T H B, Gauss-Newton
+contact blocks: their missing curvature term makes convergence linear, ~0.75 per
+iteration on the duck, which is plenty for candidates: the FEM later holds q fixed,
+q need not be an exact equilibrium). Every step's
 q is one candidate; ``sampling.select_configurations`` then keeps a few by
 furthest-point selection. A free object (no anchored handle, no Dirichlet node: the
 duck) would just be pushed away, so its six rigid modes are held: q is restricted to
@@ -43,7 +46,7 @@ class CandidateSettings:
     slide: float = 0.15  # tangential slide in the second half of a push, x object diagonal
     stiffness: float = 2.0e7  # penalty stiffness k [Pa/m] (contact.py)
     newton_iterations: int = 12
-    tolerance: float = 1e-6  # stop when the reduced step is below this x object size
+    tolerance: float = 1e-4  # Newton stops when max |dq| < this x object diagonal
     pose_candidates: int = 200  # skeleton scenes: random joint poses drawn within limits
 
 
@@ -91,7 +94,7 @@ class SubspaceQuasiStatic:
         self.size = float(np.linalg.norm(np.ptp(scene.mesh.nodes, axis=0)))
 
     def solve(self, q0: np.ndarray, collider, pose, iterations: int = 12,
-              tolerance: float = 1e-6) -> np.ndarray:
+              tolerance: float = 1e-4) -> np.ndarray:
         """(D,) the quasi-static state near q0 (D,) with the collider at ``pose``."""
         contact = PenaltyContact(collider, pose, self.k, areas=self.areas)
         q = np.asarray(q0, dtype=np.float64).copy()
@@ -104,7 +107,8 @@ class SubspaceQuasiStatic:
         for _ in range(iterations):
             x = self.sub.deform(q)
             E, g, Hd = self.elastic.energy_gradient_hessian(x, project=True)
-            Ec, gc, Hc, _ = contact.all_terms(x[self.surf])
+            xs = x[self.surf]  # energy / gradient / Gauss-Newton blocks: the stable API
+            Ec, gc, Hc = contact.energy(xs), contact.gradient(xs), contact.hessian_blocks(xs)
             H = self.elastic.matrix(Hd)
             gr = N.T @ (B.T @ g + Bs.T @ gc.ravel())
             m = len(Hc)
@@ -117,6 +121,8 @@ class SubspaceQuasiStatic:
             E0, slope, a = E + Ec, float(gr @ dy), 1.0
             while a > 1e-4 and total(q + a * dq) > E0 + 1e-4 * a * slope:
                 a *= 0.5
+            if a <= 1e-4:  # no decrease along the Newton direction: stalled
+                break
             q = q + a * dq
             if a * np.abs(dq).max() < tolerance * self.size:
                 break
@@ -151,7 +157,8 @@ def pushing_candidates(scene, collider, max_depth: float, settings: CandidateSet
                 dpt, off = depth * (s + 1) / n_press, 0.0
             else:
                 dpt = depth
-                off = settings.slide * qs.size * (s + 1 - n_press) / max(1, settings.steps - n_press)
+                frac = (s + 1 - n_press) / max(1, settings.steps - n_press)
+                off = settings.slide * qs.size * frac
             pose = sampling.place_collider(collider, R, X[node] + off * tangent, normals[node], dpt)
             q = qs.solve(q, collider, pose, settings.newton_iterations, settings.tolerance)
             out.append(q.copy())
@@ -166,5 +173,6 @@ def skeleton_candidates(scene, settings: CandidateSettings, rng: np.random.Gener
         raise ConfigError(f"scene {scene.name!r} has no skeleton: use pushing_candidates")
     lim = np.asarray(sk.limits, dtype=np.float64)  # (J, 2) [rad]
     rest = np.clip(np.zeros(len(lim)), lim[:, 0], lim[:, 1])
-    A = np.vstack([rest, lim[:, 0] + (lim[:, 1] - lim[:, 0]) * rng.random((settings.pose_candidates, len(lim)))])
+    u = rng.random((settings.pose_candidates, len(lim)))
+    A = np.vstack([rest, lim[:, 0] + (lim[:, 1] - lim[:, 0]) * u])  # (N, J) joint angles
     return np.array([scene.subspace.state_from_frames(sk.fk(a)) for a in A])  # fk: (B, 3, 4)

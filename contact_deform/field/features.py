@@ -17,11 +17,14 @@ def collider_points(x: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return (np.asarray(x) - t) @ R
 
 
-def relative_frames(F: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """(H, 12) T_c^-1 F_h for handle frames F (H, 3, 4) [A|t] world, collider pose (R, t).
+def relative_frames(F: np.ndarray, R, t: np.ndarray | None = None) -> np.ndarray:
+    """(H, 12) T_c^-1 F_h for handle frames F (H, 3, 4) [A|t] world, collider pose (R, t)
+    (or a ``geometry.Pose`` as the second argument).
 
     Columns 0..8: R^T A_h row-major; 9..11: R^T (t_h - t)  (Eq. 3, collider frame).
     """
+    if t is None:
+        R, t = R.R, R.t
     F = np.asarray(F, dtype=np.float64)
     A = np.einsum("ji,hjk->hik", R, F[:, :, :3])  # R^T A_h
     p = (F[:, :, 3] - t) @ R  # R^T (t_h - t)

@@ -136,6 +136,10 @@ class FieldRuntime:
 
     B = d x_s / d q at the evaluated points (``subspace.basis_at(W, X)`` rows x0 y0 z0 ...).
     grad_q / jacobian_q / vjp use the activations cached by the last ``evaluate``.
+    dtype: float32 (default, ~2x faster) or float64 (exact checks); pass W as a csr of the
+    same dtype (e.g. ``W.astype(np.float32)`` once at set-up) or it is cast on every call.
+    Attributes from the checkpoint: scene_name, scene_variant, scene_digest, collider_name,
+    reach (largest |z| of a near-contact training node [m]), max_displacement, meta.
     """
 
     def __init__(self, model: ContactField, dtype=np.float32, meta: dict | None = None):
@@ -165,6 +169,7 @@ class FieldRuntime:
         self._P = None
         self._cache = _Cache()
         self._layout = {}
+        self.chunk = 2048  # points per block in the gradient pass
 
     @property
     def n_handles(self) -> int:
@@ -204,25 +209,29 @@ class FieldRuntime:
         self._cache = _Cache(W, hs)
         if not grad:
             return r, None
-        return r, self._drdz(self._back_to_first())
+        # chunks keep the (3, chunk, width) intermediates in cache (memory bound otherwise)
+        k = len(r)
+        drdz = np.empty((k, 3, 3), self.dtype)
+        for i0 in range(0, k, self.chunk):
+            sl = slice(i0, min(i0 + self.chunk, k))
+            drdz[sl] = self._drdz(self._back_to_first(sl))
+        return r, drdz
 
     def _drdz(self, J1: np.ndarray) -> np.ndarray:
         """(k,3,3) dr/dz from J1 (3,k,w0) = dr/da1 (one GEMM, no einsum)."""
         c, k, w = J1.shape
         return (J1.reshape(c * k, w) @ self._Wz.T).reshape(c, k, 3).transpose(1, 0, 2)
 
-    def _back_to_first(self) -> np.ndarray:
-        """(3, k, w0): d r_c / d a1 for each output c (reverse mode, one GEMM per layer,
-        elementwise products in place: these (3, k, w) arrays are memory bound)."""
-        hs = self._cache.h
+    def _back_to_first(self, sl: slice = slice(None)) -> np.ndarray:
+        """(3, k, w0): d r_c / d a1 for each output c at the points ``sl`` of the last
+        evaluate (reverse mode over the 3 outputs: one (3k x w) GEMM per layer)."""
+        hs = [h[sl] for h in self._cache.h]
         d = 1.0 - hs[-1] * hs[-1]
-        g = np.multiply(self._Wo.T[:, None, :], d[None])  # (3, k, w_last)
+        g = self._Wo.T[:, None, :] * d[None]  # (3, k, w_last)
         for (Wl, _), hp in zip(reversed(self._hidden), reversed(hs[:-1])):
             c, k, w = g.shape
             g = (g.reshape(c * k, w) @ Wl.T).reshape(c, k, -1)
-            d = np.multiply(hp, hp, out=d if d.shape == hp.shape else None)
-            np.subtract(1.0, d, out=d)
-            g *= d[None]
+            g *= (1.0 - hp * hp)[None]
         return g
 
     def vjp(self, v: np.ndarray):

@@ -53,7 +53,8 @@ def furthest_point_indices(dist: DistanceSource, n: int, start: int = 0) -> np.n
     d0 = row(int(start))
     N = len(d0)
     if not 1 <= n <= N:
-        raise ConfigError(f"furthest-point selection: expected 1 <= n <= {N} candidates, found n={n}")
+        raise ConfigError(f"furthest-point selection: expected 1 <= n <= {N} candidates, "
+                          f"found n={n}")
     picks = np.empty(n, np.int64)
     picks[0] = int(start)
     mind = d0.copy()
@@ -200,15 +201,16 @@ def rotation_distances(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
 
     tr(Ra^T Rb) = sum of the elementwise product, so the whole matrix is one matmul.
     Near 0 the arccos form loses precision (~1e-8 rad); the chord form is used there.
+    Rotation matrices with rounding errors give angles accurate to ~1e-15 rad near 0.
     """
     A = Ra.reshape(len(Ra), 9)
     B = Rb.reshape(len(Rb), 9)
     c = np.clip((A @ B.T - 1.0) / 2.0, -1.0, 1.0)
     ang = np.arccos(c)
-    small = c > 0.99
-    if small.any():  # ||Ra - Rb||_F = 2 sqrt(2) sin(theta / 2)
-        chord2 = np.maximum((A ** 2).sum(1)[:, None] + (B ** 2).sum(1)[None] - 2 * A @ B.T, 0.0)
-        ang[small] = 2.0 * np.arcsin(np.minimum(np.sqrt(chord2[small] / 8.0), 1.0))
+    i, j = np.nonzero(c > 0.99)
+    if len(i):  # ||Ra - Rb||_F = 2 sqrt(2) sin(theta / 2), from the differences themselves
+        chord = np.linalg.norm(A[i] - B[j], axis=1)
+        ang[i, j] = 2.0 * np.arcsin(np.minimum(chord / np.sqrt(8.0), 1.0))
     return ang
 
 

@@ -24,7 +24,7 @@ from .model import ContactField, FieldConfig
 
 @dataclass
 class TrainConfig:
-    epochs: int = 300
+    epochs: int = 200
     batch_size: int = 4096  # points per step (nodes + 2 x edges)
     lr: float = 1e-2
     lr_final: float = 1e-4  # cosine decay to this over the epochs
@@ -34,7 +34,7 @@ class TrainConfig:
     far_fraction: float = 0.1  # share of far (target ~ 0) nodes / edges kept per sample
     val_fraction: float = 0.2  # share of configurations held out
     patience: int = 30  # epochs without validation improvement before stopping
-    max_steps_per_epoch: int = 0  # 0: a full pass over the training points
+    max_steps_per_epoch: int = 100  # 0: full passes; caps the CPU cost on large sets
     min_steps_per_epoch: int = 20  # small data sets: several passes per "epoch"
     seed: int = 0
     device: str = "auto"  # auto: cuda if available, else cpu

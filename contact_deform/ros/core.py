@@ -59,6 +59,7 @@ class Stats:
     max_penetration: float = 0.0    # deepest collider penetration seen [m]
     deepest_vertices: np.ndarray | None = None  # (k, 3) world, at the deepest contact
     deepest_step: int = -1
+    deepest_poses: dict = field(default_factory=dict)  # collider -> Pose at the deepest contact
     published: dict = field(default_factory=dict)  # topic -> count
 
 
@@ -285,6 +286,8 @@ class NodeCore:
             st.max_penetration = pen
             st.deepest_vertices = self.last_vertices.copy()
             st.deepest_step = st.steps
+            st.deepest_poses = {n: ci.applied for n, ci in self.colliders.items()
+                                if ci.applied is not None}
 
     # ---- secondary outputs -----------------------------------------------------------------
     def contact_markers(self, sec: int, nsec: int) -> bytes:

@@ -140,63 +140,69 @@ def write_input_bag(path: str, scene: str, colliders: list[str], duration: float
         return bag.message_count
 
 
-def main(argv: list[str] | None = None) -> int:
-    import rclpy
+def make_driver(context=None, time_source=None, **overrides):
+    """A 'contact_deform_driver' rclpy node publishing the scripts (parameters below).
+
+    time_source: () -> script time [s]; default the wall clock since start (the demo passes
+    the node's simulation time, so the scripts play in sim time even when the sim is slow).
+
+    Poses and joint states go out as pre-serialised CDR (exact sizes; rclpy's own
+    JointState serialisation carries trailing bytes that rosbags rejects).
+    """
     from geometry_msgs.msg import PoseStamped
-    from rclpy.executors import ExternalShutdownException
     from rclpy.node import Node
+    from rclpy.parameter import Parameter
     from rclpy.qos import qos_profile_sensor_data
     from sensor_msgs.msg import JointState
 
     from .params import NodeConfig
 
-    argv = list(sys.argv if argv is None else argv)
-    rclpy.init(args=argv)
+    node = Node("contact_deform_driver", context=context, parameter_overrides=[
+        Parameter(k, value=v) for k, v in overrides.items()])
+    p = {k: node.declare_parameter(k, v).value for k, v in {
+        "scene": "hand", "colliders": ["cube"], "rate": 200.0, "joint_rate": 50.0,
+        "frame_id": "world", "duration": 0.0, "joint_states_topic": "/joint_states",
+        "output_namespace": "/contact_deform"}.items()}
+    scene, frame_id = p["scene"], p["frame_id"]
+    topics = NodeConfig(scene=scene, colliders=list(p["colliders"]), frame_id=frame_id,
+                        output_namespace=p["output_namespace"]).collider_topics()
+    pubs = {n: node.create_publisher(PoseStamped, t, qos_profile_sensor_data)
+            for n, t in topics.items()}
+    joints = scene_joint_names(scene)
+    jpub = node.create_publisher(JointState, p["joint_states_topic"], qos_profile_sensor_data) \
+        if joints else None
+    every = max(1, int(round(p["rate"] / p["joint_rate"])))
+    clock = node.get_clock()
+    t0 = clock.now().nanoseconds
+    state = {"k": 0}
+    node.finished = False
+
+    def tick() -> None:
+        now = clock.now().nanoseconds
+        t = (now - t0) * 1e-9 if time_source is None else float(time_source())
+        for n, pub in pubs.items():
+            pub.publish(pose_stamped_cdr(now, frame_id, *collider_pose(scene, n, t)))
+        if jpub is not None and state["k"] % every == 0:
+            jpub.publish(joint_state_cdr(now, joints, joint_positions(joints, t)))
+        state["k"] += 1
+        if p["duration"] and t >= p["duration"]:
+            node.finished = True
+
+    node.timer = node.create_timer(1.0 / p["rate"], tick)
+    return node
+
+
+def main(argv: list[str] | None = None) -> int:
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    rclpy.init(args=list(sys.argv if argv is None else argv))
     node = None
     try:
-        node = Node("contact_deform_driver")
-        scene = node.declare_parameter("scene", "hand").value
-        colliders = node.declare_parameter("colliders", ["cube"]).value
-        rate = float(node.declare_parameter("rate", 200.0).value)
-        joint_rate = float(node.declare_parameter("joint_rate", 50.0).value)
-        frame_id = node.declare_parameter("frame_id", "world").value
-        duration = float(node.declare_parameter("duration", 0.0).value)
-        jtopic = node.declare_parameter("joint_states_topic", "/joint_states").value
-        ns = node.declare_parameter("output_namespace", "/contact_deform").value
-        topics = NodeConfig(scene=scene, colliders=list(colliders), output_namespace=ns,
-                            frame_id=frame_id).collider_topics()
-        pubs = {n: node.create_publisher(PoseStamped, t, qos_profile_sensor_data)
-                for n, t in topics.items()}
-        joints = scene_joint_names(scene)
-        jpub = node.create_publisher(JointState, jtopic, qos_profile_sensor_data) if joints else None
-        t0 = node.get_clock().now().nanoseconds
-        state = {"k": 0}
-
-        def tick() -> None:
-            now = node.get_clock().now()
-            t = (now.nanoseconds - t0) * 1e-9
-            for n, pub in pubs.items():
-                p, q = collider_pose(scene, n, t)
-                m = PoseStamped()
-                m.header.stamp = now.to_msg()
-                m.header.frame_id = frame_id
-                m.pose.position.x, m.pose.position.y, m.pose.position.z = map(float, p)
-                (m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z,
-                 m.pose.orientation.w) = map(float, q)
-                pub.publish(m)
-            state["k"] += 1
-            if jpub is not None and state["k"] % max(1, int(round(rate / joint_rate))) == 0:
-                js = JointState()
-                js.header.stamp = now.to_msg()
-                js.name = joints
-                js.position = [float(v) for v in joint_positions(joints, t)]
-                jpub.publish(js)
-            if duration and t >= duration:
-                raise SystemExit(0)
-
-        node.create_timer(1.0 / rate, tick)
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException, SystemExit):
+        node = make_driver()
+        while rclpy.ok() and not node.finished:
+            rclpy.spin_once(node, timeout_sec=0.1)
+    except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
         if node is not None:

@@ -123,6 +123,7 @@ class NodeConfig:
 def declare_parameters(node, defaults: NodeConfig | None = None) -> NodeConfig:
     """Declare one typed, described ROS parameter per NodeConfig field; read them back."""
     from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+    from rclpy.parameter import Parameter
 
     kinds = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
              float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}
@@ -136,10 +137,11 @@ def declare_parameters(node, defaults: NodeConfig | None = None) -> NodeConfig:
             ptype = kinds[type(default)]
         desc = ParameterDescriptor(name=f.name, type=ptype, read_only=True,
                                    description=f"NodeConfig.{f.name}")
-        p = node.declare_parameter(f.name, default, desc)
-        v = p.value
+        # an empty list would be declared BYTE_ARRAY: declare the type, unset, instead
+        value = Parameter.Type.STRING_ARRAY if default == [] else default
+        v = node.declare_parameter(f.name, value, desc).value
         if isinstance(default, list):
-            v = list(v or [])
+            v = [x for x in (v if v is not None else default)]
         elif isinstance(default, float) and isinstance(v, int):
             v = float(v)
         values[f.name] = v

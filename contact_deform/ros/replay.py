@@ -6,8 +6,11 @@ Inputs are the PoseStamped and JointState topics (or ``--topics``). Messages go 
 recorded CDR bytes on publishers with the recorded QoS; the header stamp is rewritten to the
 send time unless --keep-stamps (so a node's stamp checks see a live stream, also when
 looping). Timing: each message is sent at t_start + (log_time - first log_time) / rate, by
-sleeping to 3 ms before and spinning the rest. A damaged bag: everything before the damage
-is replayed, then a clear error and exit status 2.
+sleeping to 0.2 ms before and spinning the rest; the sending thread asks for SCHED_FIFO
+priority (where permitted; --no-realtime to skip), because on a loaded machine an ordinary
+thread's wake-up is delayed by whole time slices (p99 4-5 ms measured here at load 5 on 2
+cores, 0.3 ms with SCHED_FIFO). A damaged bag: everything before the damage is replayed,
+then a clear error and exit status 2.
 """
 from __future__ import annotations
 
@@ -21,7 +24,7 @@ import numpy as np
 from ..errors import BagError
 from .bag import BagMessage, read_messages, read_topics
 
-SPIN_NS = 3_000_000  # sleep until this long before a send, then spin (sleep wakes late on load)
+SPIN_NS = 200_000  # sleep until this long before a send, then spin (longer spins get preempted)
 INPUT_TYPES = ("geometry_msgs/msg/PoseStamped", "sensor_msgs/msg/JointState")
 
 
@@ -75,6 +78,9 @@ class Replayer:
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end:
             if all(p.get_subscription_count() > 0 for p in self.pubs.values()):
+                # our side has matched; give the reader's side a moment to match us too, or
+                # the first best-effort samples can be dropped
+                time.sleep(0.2)
                 return True
             time.sleep(0.005)
         return False
@@ -111,6 +117,17 @@ class Replayer:
         return (a[:, 1] - a[:, 0]) * 1e-6
 
 
+def raise_priority(priority: int = 10) -> str:
+    """Put the calling thread (only) on SCHED_FIFO; returns what happened, for the log."""
+    import os
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return f"sending at SCHED_FIFO priority {priority}"
+    except (AttributeError, PermissionError, OSError) as e:
+        return f"ordinary scheduling ({type(e).__name__}: SCHED_FIFO not permitted)"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="contact-deform-replay", description=__doc__.split("\n")[0])
     ap.add_argument("bag", help="bag directory or .mcap file")
@@ -118,6 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--loop", action="store_true", help="repeat until interrupted")
     ap.add_argument("--topics", nargs="*", default=None, help="topics to replay (default: inputs)")
     ap.add_argument("--keep-stamps", action="store_true", help="do not restamp headers")
+    ap.add_argument("--no-realtime", action="store_true",
+                    help="do not ask for SCHED_FIFO for the sending thread")
     ap.add_argument("--wait", type=float, default=2.0,
                     help="seconds to wait for subscribers before starting")
     a, ros_args = ap.parse_known_args(sys.argv[1:] if argv is None else argv)
@@ -141,8 +160,9 @@ def main(argv: list[str] | None = None) -> int:
         rp = Replayer(node, msgs, {t: qos_from_record(meta.get(t, {}).get("qos"))
                                    for t in {m.topic for m in msgs}})
         rp.wait_for_subscribers(a.wait)
+        how = "ordinary scheduling" if a.no_realtime else raise_priority()
         print(f"replaying {len(msgs)} messages on {sorted(rp.pubs)} at rate {a.rate:g}"
-              + (" (looping)" if a.loop else ""))
+              + (" (looping)" if a.loop else "") + f"; {how}")
         while True:
             rp.play(a.rate, a.keep_stamps, should_stop=lambda: not rclpy.ok())
             if not a.loop or not rclpy.ok():

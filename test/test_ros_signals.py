@@ -1,0 +1,63 @@
+"""The node as a process: SIGINT / SIGTERM close the MCAP properly (summary, metadata.yaml);
+SIGKILL leaves a file whose flushed messages `python -m contact_deform.ros.bag recover`
+gets back."""
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+pytest.importorskip("rclpy")
+from contact_deform.ros import bag  # noqa: E402
+
+ARGS = ["--ros-args", "-p", "scene:=jelly", "-p", "variant:=small", "-p", "models:=none",
+        "-p", "colliders:=[sphere]", "-p", "marker_rate:=10.0"]
+
+
+def _start(tmp_path, name):
+    out = tmp_path / name
+    proc = subprocess.Popen([sys.executable, "-m", "contact_deform.ros.node", *ARGS,
+                             "-p", f"record_path:={out}"], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, env=dict(os.environ))
+    f = out / f"{name}_0.mcap"
+    t_end = time.monotonic() + 90
+    # recording: the file exists and has passed its first flush (1 s) with some steps in it
+    while time.monotonic() < t_end and proc.poll() is None:
+        if f.exists() and f.stat().st_size > 20_000:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.stdout.read()
+    assert f.exists() and f.stat().st_size > 20_000
+    return proc, out, f
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_closes_the_recording(tmp_path, sig):
+    proc, out, f = _start(tmp_path, f"rec_{sig.name.lower()}")
+    proc.send_signal(sig)
+    log, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0, log
+    assert "stopped after" in log
+    assert (out / "metadata.yaml").is_file()
+    msgs = list(bag.read_messages(out))  # indexed read: needs the summary
+    topics = {m.topic for m in msgs}
+    assert {"/contact_deform/mesh/topology", "/contact_deform/mesh/points"} <= topics
+    info = bag.read_topics(out)
+    assert info["/contact_deform/sphere/pose"]["qos"][0]["reliability"] == "best_effort"
+
+
+def test_sigkill_leaves_a_recoverable_file(tmp_path):
+    proc, out, f = _start(tmp_path, "killed")
+    proc.kill()
+    proc.communicate(timeout=30)
+    assert not (out / "metadata.yaml").exists()
+    with pytest.raises(bag.BagError):
+        list(bag.read_messages(out))
+    r = subprocess.run([sys.executable, "-m", "contact_deform.ros.bag", "recover", str(f),
+                        str(tmp_path / "recovered")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "recovered" in r.stdout
+    msgs = list(bag.read_messages(tmp_path / "recovered"))
+    assert sum(m.topic == "/contact_deform/mesh/points" for m in msgs) >= 1
