@@ -12,6 +12,9 @@ defaults:
   rotation_candidates: 2000   # random rotations the SO(3) FPS picks from
   region_min_z_fraction: 0.0
   normal_smoothing: 2
+  skip_configurations: 0      # held-out sets: skip the training set's furthest-point picks
+  skip_locations: 0
+  skip_rotations: 0
   seed: 0
   jobs: 1
   candidates:                 # subspace quasi-static pushes -> candidate configurations

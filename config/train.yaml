@@ -13,6 +13,7 @@ train:
   edge_fraction: 0.25
   near_threshold: 0.01  # |r| above this x the sample's max: near contact, always kept
   far_fraction: 0.1     # share of far nodes / edges kept (so the field learns zero there)
+  relative_weighting: true  # each sample weighted by 1 / its mean |r|^2 (the report's error is per sample)
   val_fraction: 0.2     # configurations held out for validation / early stopping
   patience: 30
   max_steps_per_epoch: 100  # an epoch: a random subset of <= 100 steps (~18 ms each on CPU at 4096)

@@ -55,6 +55,11 @@ class GenerateSettings:
     rotation_candidates: int = 2000
     region_min_z_fraction: float = 0.0  # contact only above this share of the height
     normal_smoothing: int = 2  # rounds of vertex-normal averaging (staircase surfaces)
+    # Held-out sets: skip the first k furthest-point picks (those of a training set made
+    # with the same seed), so the picks are the ones furthest from the training data.
+    skip_configurations: int = 0
+    skip_locations: int = 0
+    skip_rotations: int = 0
     seed: int = 0
     jobs: int = 1  # worker processes (does not change the plan or the results)
     candidates: cfgs.CandidateSettings = field(default_factory=cfgs.CandidateSettings)
@@ -113,19 +118,22 @@ def build_plan(scene, collider_name: str, settings: GenerateSettings) -> dict:
     t0 = time.perf_counter()
     if scene.skeleton is not None:
         Q = cfgs.skeleton_candidates(scene, settings.candidates, rng_cand)
-    elif settings.configurations > 1:
+    elif settings.configurations + settings.skip_configurations > 1:
         Q = cfgs.pushing_candidates(scene, collider, max_depth, settings.candidates, rng_cand,
                                     region=region)
     else:
         Q = sub.rest_state()[None]
-    if settings.configurations > len(Q):
-        raise ConfigError(f"asked for {settings.configurations} configurations but only "
+    n_c, k_c = settings.configurations, settings.skip_configurations
+    if n_c + k_c > len(Q):
+        raise ConfigError(f"asked for {n_c} configurations (after skipping {k_c}) but only "
                           f"{len(Q)} candidates exist (raise candidates.paths / steps)")
-    ci = sampling.select_configurations(sub, Q, settings.configurations) if len(Q) > 1 \
+    ci = sampling.select_configurations(sub, Q, n_c + k_c)[k_c:] if len(Q) > 1 \
         else np.zeros(1, np.int64)
     t_conf = time.perf_counter() - t0
-    nodes = sampling.select_contact_nodes(X, faces, settings.locations, region=region)
-    Rs = sampling.select_rotations(settings.rotations, rng_rot, settings.rotation_candidates)
+    k_l, k_r = settings.skip_locations, settings.skip_rotations
+    nodes = sampling.select_contact_nodes(X, faces, settings.locations + k_l, region=region)[k_l:]
+    Rs = sampling.select_rotations(settings.rotations + k_r, rng_rot,
+                                   settings.rotation_candidates)[k_r:]
     M = settings.depths
     tasks = []
     for c, qi in enumerate(ci):
@@ -137,7 +145,8 @@ def build_plan(scene, collider_name: str, settings: GenerateSettings) -> dict:
                 depths = sampling.depth_schedule(max_depth, M, settings.depth_noise, rng_depth)
                 trans = [sampling.place_collider(collider, R, xs[node], nrm[node], d).t
                          for d in depths]
-                tasks.append({"task": t, "config_index": c, "location_index": li,
+                tasks.append({"task": t, "config_index": c, "candidate_index": int(qi),
+                              "location_index": li,
                               "contact_node": int(node), "rotation_index": k,
                               "point": xs[node].tolist(), "normal": nrm[node].tolist(),
                               "depths": depths.tolist(),
@@ -243,7 +252,8 @@ def _solve_task(job: dict, report=None) -> list[dict]:
                          contact_node=job["contact_node"], config_index=job["config_index"],
                          rotation_index=job["rotation_index"],
                          location_index=job["location_index"],
-                         task=job["task"], r=res.d @ R,  # r_i = R^T d_i (collider frame)
+                         task=job["task"], candidate_index=job["candidate_index"],
+                         r=res.d @ R,  # r_i = R^T d_i (collider frame)
                          converged=bool(res.converged), iterations=int(res.iterations),
                          residual=float(res.residual), seconds=float(res.seconds),
                          force=res.force, max_penetration=float(res.max_penetration),

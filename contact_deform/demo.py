@@ -107,6 +107,13 @@ def _box_axes(ax, pts):
     ax.set_zlabel("z [m]")
 
 
+def _gap_cmap():
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import ListedColormap
+
+    return ListedColormap(plt.get_cmap("magma")(np.linspace(0.0, 0.8, 256)))  # no pale end
+
+
 def render(path: Path, V, rest, F, pose, collider, step: int, dt: float) -> None:
     """demo.png at the deepest contact: the whole surface (displacement from rest), the
     contact side close up (gap to the collider), and a section through the contact."""
@@ -136,19 +143,19 @@ def render(path: Path, V, rest, F, pose, collider, step: int, dt: float) -> None
     ax.set_title(f"whole surface, displacement from rest (max {dmax * 1e3:.1f} mm)", fontsize=10)
     ax = fig.add_subplot(1, 3, 2, projection="3d")
     gmax = 0.006
-    _draw_surface(ax, V, F[near_f], np.clip(gap, 0, None), gmax, "magma")
+    _draw_surface(ax, V, F[near_f], np.clip(gap, 0, None), gmax, _gap_cmap())
     for e in edges:
         ax.plot(*e.T, color=(0.1, 0.6, 0.9), lw=0.8)
     _box_axes(ax, np.concatenate([V[F[near_f]].reshape(-1, 3), cv]) if near_f.any() else cv)
     ax.view_init(elev=-20, azim=-60)
-    ax.set_title("contact side close up: gap to the collider (black = touching, 6 mm+ = light)",
+    ax.set_title("contact side close up: gap to the collider (black = touching, 6 mm+ = orange)",
                  fontsize=10)
     # section through the collider centre, across its press direction (x = const)
     ax = fig.add_subplot(1, 3, 3)
     band = np.abs(V[:, 0] - pose.t[0]) < 0.0015
     band &= np.linalg.norm(V[:, 1:] - pose.t[1:], axis=1) < 2.5 * collider.radius
     ax.scatter(rest[band, 1], rest[band, 2], s=3, c="0.7", label="rest")
-    ax.scatter(V[band, 1], V[band, 2], s=3, c=np.clip(gap[band], 0, gmax), cmap="magma",
+    ax.scatter(V[band, 1], V[band, 2], s=3, c=np.clip(gap[band], 0, gmax), cmap=_gap_cmap(),
                vmin=0, vmax=gmax, label="deformed (gap colour)")
     ys = np.linspace(pose.t[1] - 2 * collider.radius, pose.t[1] + 2 * collider.radius, 200)
     zs = np.linspace(pose.t[2] - 2 * collider.radius, pose.t[2] + 2 * collider.radius, 200)

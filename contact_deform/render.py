@@ -71,7 +71,7 @@ def _frame_axis(ax, points: np.ndarray, view_dir: np.ndarray | None) -> None:
     ax.set_xlim(c[0] - h, c[0] + h)
     ax.set_ylim(c[1] - h, c[1] + h)
     ax.set_zlim(c[2] - h, c[2] + h)
-    ax.set_box_aspect((1, 1, 1), zoom=1.35)
+    ax.set_box_aspect((1, 1, 1), zoom=1.15)
     if view_dir is not None:  # look along -view_dir (camera on the view_dir side)
         d = np.asarray(view_dir, np.float64) / max(np.linalg.norm(view_dir), 1e-30)
         ax.view_init(elev=np.degrees(np.arcsin(np.clip(d[2], -1, 1))),
@@ -99,6 +99,7 @@ def comparison_figure(path: str | Path, panels: list[Panel], *, label: str = "",
     sm = None
     for i, p in enumerate(panels):
         ax = fig.add_subplot(1, n, i + 1, projection="3d")
+        ax.computed_zorder = False  # draw order = call order: the translucent collider on top
         s = draw_mesh(ax, p.vertices, p.faces, p.values, cmap=cmap, vmin=0.0, vmax=vmax)
         sm = s or sm
         if collider is not None:

@@ -290,3 +290,13 @@ def test_skeleton_bones_follow_joint_targets(kinematic):
         assert err < 2e-3
     moved = np.abs(r.vertices - sim.rest_vertices).max()
     assert moved > 0.02
+
+
+def test_reduced_fast_terms_match_fem_law():
+    """The reduced model's own psi / P (explicit cofactors) equal fem.elastic's law."""
+    sc = box_scene(anchored=False)
+    red = ReducedElastic(sc.mesh, sc.material, sc.subspace)
+    F = np.eye(3) + 0.3 * np.random.default_rng(2).standard_normal((50, 3, 3))
+    psi, P = red._psi_P(F, True)
+    psi0, P0, _ = red.model.law.terms(F, hessian=False)
+    assert np.allclose(psi, psi0, rtol=1e-12, atol=1e-9) and np.allclose(P, P0.reshape(-1, 9), rtol=1e-12, atol=1e-9)

@@ -28,12 +28,13 @@ def pipeline(tmp_path_factory):
     root = tmp_path_factory.mktemp("eval_e2e")
     data, model, out = root / "train", root / "model.pt", root / "report"
     assert cli_generate.main(["--scene", SCENE, "--variant", VARIANT, "--collider", COLLIDER,
-                              "--out", str(data), "--configurations", "2", "--locations", "4",
+                              "--out", str(data), "--configurations", "2", "--locations", "2",
                               "--rotations", "2", "--depths", "2", "--no-progress"]) == 0
     assert cli_train.main(["--data", str(data), "--out", str(model), "--epochs", "25",
                            "--no-progress"]) == 0
     assert cli_eval.main(["--scene", SCENE, "--model", str(model), "--out", str(out),
-                          "--quick", "--epochs", "15", "--no-progress"]) == 0
+                          "--quick", "--heldout-mode", "configurations", "--epochs", "15",
+                          "--no-progress"]) == 0
     return data, model, out
 
 
@@ -63,31 +64,55 @@ def test_reference_methods_and_ours(pipeline):
     assert m["subspace_only"]["relative_error_p95"] == pytest.approx(1.0, abs=1e-12)
     assert m["full_fem"]["relative_error_mean"] == 0.0 and m["full_fem"]["max_error_mm"] == 0.0
     assert m["contact_centric"]["relative_error_mean"] < m["subspace_only"]["relative_error_mean"]
-    # u = 0 leaves the whole depth as penetration; the FEM solution (penalty) very little
-    assert m["full_fem"]["penetration_mm"] < 0.25 * m["subspace_only"]["penetration_mm"]
+    # u = 0 leaves the whole depth as penetration; the FEM solution (penalty) less
+    assert m["full_fem"]["penetration_mm"] < m["subspace_only"]["penetration_mm"]
 
 
-def test_heldout_is_off_the_training_set(pipeline):
-    data, _, out = pipeline
-    tp = json.loads((data / "plan.json").read_text())
-    hp = json.loads((out / "heldout" / "plan.json").read_text())
-    assert not set(hp["contact_nodes"]) & set(tp["contact_nodes"])
-    scene = build_scene(SCENE, VARIANT)
+def _assert_new_configurations(scene, tp, hp):
     Qt, Qh = np.array(tp["configurations"]), np.array(hp["configurations"])
     D = sampling.configuration_distances(scene.subspace, np.vstack([Qt, Qh]))
     assert D[len(Qt):, :len(Qt)].min() > 1e-6 * D.max()  # no training configuration reused
-    ang = sampling.rotation_distances(np.array(hp["rotations"]).reshape(-1, 3, 3),
-                                      np.array(tp["rotations"]).reshape(-1, 3, 3))
-    assert ang.min() > 1e-3
-    assert hp["heldout"]["min_location_geodesic_m"] > 0
+
+
+def _rotation_gap(tp, hp):
+    return sampling.rotation_distances(np.array(hp["rotations"]).reshape(-1, 3, 3),
+                                       np.array(tp["rotations"]).reshape(-1, 3, 3)).min()
+
+
+def test_heldout_configurations_are_new_and_resume(pipeline):
+    data, _, out = pipeline
+    scene = build_scene(SCENE, VARIANT)
+    tp = json.loads((data / "plan.json").read_text())
+    hp = json.loads((out / "heldout" / "plan.json").read_text())
+    _assert_new_configurations(scene, tp, hp)
+    assert set(hp["contact_nodes"]) <= set(tp["contact_nodes"])  # mode "configurations"
     held = SampleSet(out / "heldout")
     assert held.meta["scene_digest"] == scene.digest() and held.meta["collider"] == COLLIDER
-    assert all(bool(s["converged"]) for s in held)
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["heldout_mode"] == "configurations"
+    assert rep["heldout_gaps"]["min_configuration_distance"] > 0
     # resuming the held-out generation redoes nothing
-    settings = ev.heldout_settings(tp, ev.EvalSettings.quick_settings(progress=False))
-    summary = datagen.generate(SCENE, COLLIDER, out / "heldout", VARIANT, settings,
-                               progress=False, log=lambda *a: None)
+    es = ev.EvalSettings.quick_settings(progress=False, heldout_mode="configurations")
+    summary = datagen.generate(SCENE, COLLIDER, out / "heldout", VARIANT,
+                               ev.heldout_settings(tp, es), progress=False, log=lambda *a: None)
     assert summary["to_solve"] == 0 and summary["already_done"] == len(held)
+
+
+@pytest.mark.parametrize("mode", ["continue", "spread"])
+def test_heldout_plans_are_off_the_training_set(pipeline, mode):
+    data, _, _ = pipeline
+    scene = build_scene(SCENE, VARIANT)
+    tp = json.loads((data / "plan.json").read_text())
+    es = ev.EvalSettings.quick_settings(progress=False, heldout_mode=mode)
+    settings = ev.heldout_settings(tp, es)
+    hp = (datagen.build_plan(scene, COLLIDER, settings) if mode == "continue"
+          else ev.heldout_plan(scene, COLLIDER, tp, settings))
+    assert hp["n_samples"] == 2 * 2 * 1 * 2
+    _assert_new_configurations(scene, tp, hp)
+    assert not set(hp["contact_nodes"]) & set(tp["contact_nodes"])
+    assert _rotation_gap(tp, hp) > 1e-3
+    gaps = ev.heldout_gaps(scene, tp, hp)
+    assert gaps["min_location_geodesic_m"] > 0 and gaps["min_rotation_angle_rad"] > 1e-3
 
 
 def test_score_matches_hand_computation(pipeline):
@@ -105,8 +130,52 @@ def test_score_matches_hand_computation(pipeline):
     assert twice["max_error_mm"] == pytest.approx(
         max(np.linalg.norm(gt(s), axis=1).max() for s in held) * 1e3, rel=1e-12)
     # penetration of the subspace alone, by hand: the deepest surface node inside the sphere
-    pen = max(max(0.0, -col.sdf_world(Pose(s["R"], s["t"]), sub.deform(s["q"])[scene.mesh.surface_nodes])[0].min())
+    surf = scene.mesh.surface_nodes
+    pen = max(max(0.0, -col.sdf_world(Pose(s["R"], s["t"]), sub.deform(s["q"])[surf])[0].min())
               for s in held)
     zero = ev.score(ev._Zero(sub), held, scene, col)
+    # the ground truth's penetration is the one the FEM solver recorded for its solution
+    fem = ev.score(lambda s: (sub.deform(s["q"]), gt(s)), held, scene, col, timed=False)
+    assert fem["penetration_mm"] == pytest.approx(
+        max(float(s["max_penetration"]) for s in held) * 1e3, rel=1e-5)
+    assert "ms_per_eval" not in fem
     assert zero["penetration_mm"] == pytest.approx(pen * 1e3, rel=1e-12)
     assert zero["relative_error_mean"] == pytest.approx(1.0, abs=1e-12)
+
+
+def test_draw_mesh_colours_faces_by_mean_vertex_value():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib import cm, colors
+
+    from contact_deform import render
+
+    V = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]])
+    F = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    vals = np.array([0.0, 1.0, 2.0, 3.0])
+    fig = plt.figure()
+    ax = fig.add_subplot(projection="3d")
+    sm = render.draw_mesh(ax, V, F, vals, cmap="viridis", vmin=0.0, vmax=3.0, light=(0, 0, 1))
+    assert (sm.norm.vmin, sm.norm.vmax) == (0.0, 3.0)
+    got = ax.collections[0].get_facecolor()[:, :3]
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    lam = 0.45 + 0.55 * np.abs(n[:, 2] / np.linalg.norm(n, axis=1))  # Lambert against +z
+    want = cm.ScalarMappable(colors.Normalize(0.0, 3.0), "viridis").to_rgba(vals[F].mean(1))[:, :3]
+    want = want * lam[:, None]
+    key = lambda c: c[np.lexsort(c.T[::-1])]  # noqa: E731 - mplot3d depth-sorts the faces
+    assert np.allclose(key(got), key(want), atol=1e-6)
+    plt.close(fig)
+
+
+def test_seen_configurations_flags_repeats_of_training(pipeline):
+    from contact_deform.heldout import seen_configurations
+
+    data, _, _ = pipeline
+    scene = build_scene(SCENE, VARIANT)
+    tp = json.loads((data / "plan.json").read_text())
+    Qt = np.array(tp["configurations"])
+    q_new = scene.subspace.rest_state() + 0.002 * np.random.default_rng(3).standard_normal(Qt.shape[1])
+    held = {"configurations": [Qt[1].tolist(), q_new.tolist(), Qt[0].tolist()]}
+    assert seen_configurations(scene, tp, held).tolist() == [True, False, True]

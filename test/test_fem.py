@@ -176,6 +176,32 @@ def test_penalty_contact_derivatives_and_force():
     assert np.all(np.einsum("ij,ij->i", f[inside], x[inside] - pose.t) > 0)
 
 
+def test_smoothed_penalty_is_c2_and_consistent():
+    from contact_deform.fem.contact import penalty_profile
+    eps = 1e-3
+    p = np.array([0.0, 0.5e-3, eps - 1e-12, eps + 1e-12, 3e-3])
+    f, f1, f2 = penalty_profile(p, eps)
+    assert f[0] == f1[0] == f2[0] == 0.0
+    np.testing.assert_allclose(f[2:4], [eps ** 2 / 6] * 2, rtol=1e-8)
+    np.testing.assert_allclose(f1[2:4], [eps / 2] * 2, rtol=1e-8)
+    np.testing.assert_allclose(f2[2:4], [1.0, 1.0], rtol=1e-8)
+    h = 1e-8
+    pp = np.array([0.3e-3, 2e-3])
+    for k, (a, b) in enumerate(((0, 1), (1, 2))):
+        num = (penalty_profile(pp + h, eps)[a] - penalty_profile(pp - h, eps)[a]) / (2 * h)
+        np.testing.assert_allclose(num, penalty_profile(pp, eps)[b], rtol=1e-6)
+    sph, pose = Sphere(0.5), Pose(np.eye(3), [0.0, 0.0, 0.0])
+    rng = np.random.default_rng(11)
+    x = rng.uniform(-0.6, 0.6, (30, 3))
+    c = PenaltyContact(sph, pose, 1e4, smoothing=0.05, curvature=True)
+    g_fd = _fd_gradient(lambda v: c.energy(v.reshape(-1, 3)), x, h=1e-7)
+    np.testing.assert_allclose(c.gradient(x).ravel(), g_fd, atol=1e-5 * np.abs(g_fd).max())
+    H_fd = _fd_jacobian(lambda v: c.gradient(v.reshape(-1, 3)).ravel(), x, h=1e-7)
+    Hb = c.hessian_blocks(x)
+    for i in range(30):
+        np.testing.assert_allclose(Hb[i], H_fd[3 * i:3 * i + 3, 3 * i:3 * i + 3], atol=1e-2 * 1e4)
+
+
 def test_surface_areas_sum_to_box_area():
     mesh = box_tet_mesh([0, 0, 0], [1.0, 2.0, 3.0], (2, 3, 4))
     a = surface_areas(mesh.nodes, mesh.faces)
@@ -235,9 +261,10 @@ def test_nullspace_equilibrium_balances_in_subspace(nullspace_case):
     mesh, sub, x_s, fixed, poses = nullspace_case
     s = SolverSettings(newton_rtol=1e-10)
     r = NullSpaceSolver(mesh, MAT, sub.basis, fixed, s).solve(x_s, Sphere(0.3), poses[-1])
-    k = s.penalty_scale * MAT.young / mean_edge_length(mesh)
+    h = mean_edge_length(mesh)
+    k = s.penalty_scale * MAT.young / h
     a = surface_areas(mesh.nodes, mesh.faces)[mesh.surface_nodes]
-    contact = PenaltyContact(Sphere(0.3), poses[-1], k, a)
+    contact = PenaltyContact(Sphere(0.3), poses[-1], k, a, smoothing=s.smoothing * h)
     g = ElasticModel(mesh, MAT).gradient(r.x)
     g[(3 * mesh.surface_nodes[:, None] + np.arange(3)).ravel()] += \
         contact.gradient(r.x[mesh.surface_nodes]).ravel()

@@ -52,7 +52,7 @@ def test_hertz_sphere_on_block():
     rows = []
     for delta in DEPTHS:  # a depth sequence, each solve warm-started from the previous
         r = solve_full(mesh, mat, Sphere(R), Pose(np.eye(3), [0.0, 0.0, R - delta]), bottom,
-                       SolverSettings(), x0=x0, fixed_dofs=sym)
+                       SolverSettings(smoothing=0.0), x0=x0, fixed_dofs=sym)
         assert r.converged
         x0 = r.x
         F = -4.0 * r.force[2]  # quarter model; the collider pushes the block down (-z)

@@ -22,6 +22,7 @@ from contact_deform.ros.node import LATCHED, RELIABLE, SENSOR, ContactDeformNode
 from contact_deform.ros.params import NodeConfig  # noqa: E402
 
 TIMEOUT = 20.0
+DEEP = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE)
 
 
 @pytest.fixture(scope="module")
@@ -81,9 +82,11 @@ def _pose_msg(node, z, frame="world"):
 def test_pose_in_mesh_out(hand_sim):
     h = Harness(hand_sim)
     try:
-        h.subscribe(PointCloud2, "/contact_deform/mesh/points", RELIABLE)
-        h.subscribe(Marker, "/contact_deform/mesh/marker", RELIABLE)
-        h.subscribe(DiagnosticArray, "/diagnostics", RELIABLE)
+        # deep reader queues: this executor also runs the node, so the peer's callbacks can
+        # wait several steps (a separate subscriber process would not)
+        h.subscribe(PointCloud2, "/contact_deform/mesh/points", DEEP)
+        h.subscribe(Marker, "/contact_deform/mesh/marker", DEEP)
+        h.subscribe(DiagnosticArray, "/diagnostics", DEEP)
         pub = h.peer.create_publisher(PoseStamped, "/contact_deform/cube/pose", SENSOR)
         assert h.wait(lambda: pub.get_subscription_count() > 0)
         rest = hand_sim.rest_vertices.copy()
@@ -104,10 +107,13 @@ def test_pose_in_mesh_out(hand_sim):
         far = rest[:, 1] > 0.15  # fingertips
         assert d[under, 2].mean() > 5e-4            # the palm under the cube is pushed up (+z)
         assert np.abs(d[under, 2]).mean() > 3 * np.abs(d[far, 2]).mean()
-        # stamps are simulation time: consecutive points messages exactly dt apart
+        # stamps are simulation time: consecutive points messages whole steps apart (one,
+        # unless a slow machine made the clock skip ahead, which is counted)
         stamps = [meshmsg.read_pointcloud_xyz(b)[0] for b in h.got["/contact_deform/mesh/points"][-5:]]
         ns = np.array([s * 10**9 + n for s, n, _ in stamps])
-        assert set(np.diff(ns)) == {h.node.core.dt_ns}
+        steps = np.diff(ns) / h.node.core.dt_ns
+        assert np.all(steps == np.round(steps)) and np.all(steps >= 1)
+        assert np.all(steps == 1) or h.node.core.counters.get("clock_skips", 0) > 0
         # the marker carries the same surface, as triangles
         _, P = meshmsg.read_marker_points(h.got["/contact_deform/mesh/marker"][-1])
         assert P.shape == (3 * len(hand_sim.surface_faces), 3) and np.all(np.isfinite(P))

@@ -115,7 +115,7 @@ def test_history_logs_named_loss_terms_and_split_is_by_configuration(trained):
 def test_loss_terms_match_a_direct_computation():
     mesh, sub = toy_subspace(shape=(4, 2, 2))
     samples = synthetic_samples(mesh, sub, 2, 3, seed=3)
-    cfg = TrainConfig(progress=False)
+    cfg = TrainConfig(progress=False, relative_weighting=False)
     data = build_data(samples, mesh, sub, cfg)
     from contact_deform.field.features import Normalisation
 
@@ -141,6 +141,24 @@ def test_loss_terms_match_a_direct_computation():
     assert float(terms["node_l2"]) == pytest.approx(node, rel=1e-4)
     assert float(terms["edge_l2"]) == pytest.approx(edge, rel=1e-4)
     assert float(terms["total"]) == pytest.approx(node + 2.0 * edge, rel=1e-4)
+    # relative weighting: each sample scaled by 1 / its mean |r|^2 (mean weight 1)
+    dw = build_data(samples, mesh, sub, TrainConfig(progress=False))
+    msq = np.array([np.mean((s["r"].astype(float) ** 2).sum(1)) for s in samples])
+    np.testing.assert_allclose(dw.sample_weight, (1 / msq) / np.mean(1 / msq), rtol=1e-6)
+    Tw = _Tensors(dw, np.ones(len(samples), bool), norm, torch.device("cpu"))
+    with torch.no_grad():
+        tw = loss_terms(model, Tw, sel_n, sel_e, edge_weight=2.0)
+    wn = dw.sample_weight[P.sid]
+    assert float(tw["node_l2"]) == pytest.approx(np.mean((e ** 2).sum(1) * wn), rel=1e-4)
+    # the whole-split evaluation: same terms, and the per-sample relative error
+    from contact_deform.field.train import evaluate_split
+
+    ev = evaluate_split(model, Tw, 2.0, chunk=50)
+    assert ev["node_l2"] == pytest.approx(float(tw["node_l2"]), rel=1e-4)
+    assert ev["edge_l2"] == pytest.approx(float(tw["edge_l2"]), rel=1e-4)
+    err = (e * norm.r_std) ** 2
+    per = [np.sqrt(err[P.sid == s].sum() / (P.r[P.sid == s] ** 2).sum()) for s in range(len(samples))]
+    assert ev["rel_mean"] == pytest.approx(np.mean(per), rel=1e-4)
 
 
 def test_baselines_train_and_round_trip(tmp_path):

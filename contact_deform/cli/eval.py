@@ -14,10 +14,12 @@ speed_vs_error.png, error_vs_configurations.png (handle scenes), samples_*.png
 from __future__ import annotations
 
 import argparse
+import json
 import shlex
 import sys
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from ..errors import ContactDeformError, DataError, SceneError
@@ -37,6 +39,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="few held-out samples, short baseline training, no width sweep")
     p.add_argument("--object-space", help="object-space baseline checkpoint (else trained here)")
     p.add_argument("--dense", help="dense-ablation checkpoint (else trained here)")
+    p.add_argument("--heldout-mode", choices=["continue", "configurations", "spread"],
+                   help="continue (default): configurations, locations and rotations all "
+                        "continue the training set's furthest-point picks; configurations: only "
+                        "new configurations; spread: typical states from another seed")
     p.add_argument("--heldout-configurations", type=int)
     p.add_argument("--heldout-locations", type=int)
     p.add_argument("--heldout-rotations", type=int)
@@ -54,7 +60,8 @@ def _settings(a):
     from ..evaluate import EvalSettings
 
     over = {k: v for k, v in {
-        "heldout_configurations": a.heldout_configurations, "heldout_locations": a.heldout_locations,
+        "heldout_mode": a.heldout_mode, "heldout_configurations": a.heldout_configurations,
+        "heldout_locations": a.heldout_locations,
         "heldout_rotations": a.heldout_rotations, "heldout_depths": a.heldout_depths,
         "epochs": a.epochs, "render_samples": a.render, "jobs": a.jobs, "seed": a.seed,
         "widths": tuple(a.widths) if a.widths is not None else None}.items() if v is not None}
@@ -64,7 +71,8 @@ def _settings(a):
 
 def build_inputs(a, es, log=print):
     """Scene, model, training subset and held-out samples from the arguments."""
-    from ..evaluate import Inputs, make_heldout
+    from ..evaluate import Inputs
+    from ..heldout import heldout_gaps, make_heldout, seen_configurations
     from ..field.checkpoint import read_checkpoint
     from ..field.data import SampleSet
     from ..paths import models_dir
@@ -81,7 +89,8 @@ def build_inputs(a, es, log=print):
     variant = a.variant or meta.get("variant", "full")
     scene = build_scene(a.scene, variant)
     if meta.get("collider") not in (None, collider):
-        raise DataError(f"{model}: trained for collider {meta.get('collider')!r}, asked for {collider!r}")
+        raise DataError(f"{model}: trained for collider {meta.get('collider')!r}, "
+                        f"asked for {collider!r}")
     data = a.data or meta.get("data")
     if not data:
         raise DataError(f"{model}: no --data given and the checkpoint records no training data")
@@ -97,7 +106,22 @@ def build_inputs(a, es, log=print):
     else:
         held = make_heldout(scene, collider, Path(data), held_dir, es, log)
     heldout = [s for s in held if bool(s["converged"])]
-    info = {"train_data_info": info, "heldout_not_converged": len(held) - len(heldout),
+    n_conv, gaps, seen = len(heldout), None, []
+    if (held_dir / "plan.json").is_file() and (Path(data) / "plan.json").is_file():
+        tp = json.loads((Path(data) / "plan.json").read_text())
+        hp = json.loads((held_dir / "plan.json").read_text())
+        seen = np.flatnonzero(seen_configurations(scene, tp, hp)).tolist()
+        if seen:  # never evaluate on a configuration the model was trained on
+            log(f"contact-deform-eval: held-out configurations {seen} repeat training ones: "
+                f"their samples are left out")
+            heldout = [s for s in heldout if int(s["config_index"]) not in seen]
+            hp = {**hp, "configurations": [q for c, q in enumerate(hp["configurations"])
+                                           if c not in seen]}
+        gaps = heldout_gaps(scene, tp, hp) if hp["configurations"] else None
+    info = {"heldout_gaps": gaps, "train_data_info": info,
+            "heldout_excluded_training_configurations": seen,
+            "heldout_excluded_samples": n_conv - len(heldout),
+            "heldout_not_converged": len(held) - n_conv,
             "heldout_failed_recorded": len(held.failed())}
     return Inputs(scene, collider, model, train, Path(data), heldout, held_dir,
                   {"dense": a.dense, "object_space": a.object_space}, info)
@@ -120,7 +144,8 @@ def main(argv=None) -> int:
     m = rep["methods"]
     print(f"wrote {Path(a.out) / 'report.json'}: contact_centric "
           f"{m['contact_centric']['relative_error_mean']:.3f}, object_space "
-          f"{m['object_space']['relative_error_mean']:.3f}, dense {m['dense']['relative_error_mean']:.3f} "
+          f"{m['object_space']['relative_error_mean']:.3f}, dense "
+          f"{m['dense']['relative_error_mean']:.3f} "
           f"(mean relative error, {rep['test_samples']} held-out samples)", flush=True)
     return 0 if finite_report(rep) else 1
 

@@ -3,10 +3,14 @@
     contact-deform-generate --scene S [--variant small|full] --collider C --out DIR
         [--configurations N] [--locations L] [--rotations K] [--depths M]
         [--max-depth D] [--jobs J] [--seed SEED] [--limit N] [--retry-failed]
+        [--skip-configurations N --skip-locations L --skip-rotations K]   (held-out set)
 
 Defaults per scene come from config/generate.yaml. DIR gets meta.json, plan.json,
 samples/NNNNNN.npz and failed.jsonl (field/data.py). Running it again on the same DIR
 resumes: finished samples are not redone (paper Sections 4.2, 4.3; datagen.py).
+A held-out set: the same seed and counts, plus --skip-* set to the training set's
+counts: its picks continue the furthest-point sequences, so they are the configurations,
+locations and rotations furthest from the training ones.
 """
 from __future__ import annotations
 
@@ -31,6 +35,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--max-depth", type=float, help="deepest penetration [m]")
     p.add_argument("--jobs", type=int, help="worker processes")
     p.add_argument("--seed", type=int, help="seed of the plan")
+    p.add_argument("--skip-configurations", type=int,
+                   help="held-out set: skip the first N configuration picks (a training set's)")
+    p.add_argument("--skip-locations", type=int, help="held-out set: skip the first N locations")
+    p.add_argument("--skip-rotations", type=int, help="held-out set: skip the first N rotations")
     p.add_argument("--limit", type=int, help="solve at most this many samples in this run")
     p.add_argument("--retry-failed", action="store_true", help="solve failed samples again")
     p.add_argument("--config", default=CONFIG_FILE,
@@ -46,7 +54,9 @@ def main(argv=None) -> int:
         settings = load_settings(a.scene, a.variant, {
             "configurations": a.configurations, "locations": a.locations,
             "rotations": a.rotations, "depths": a.depths, "max_depth": a.max_depth,
-            "jobs": a.jobs, "seed": a.seed}, config=a.config)
+            "jobs": a.jobs, "seed": a.seed, "skip_configurations": a.skip_configurations,
+            "skip_locations": a.skip_locations, "skip_rotations": a.skip_rotations},
+            config=a.config)
         summary = generate(a.scene, a.collider, a.out, a.variant, settings, limit=a.limit,
                            retry_failed=a.retry_failed, progress=not a.no_progress)
     except ContactDeformError as e:

@@ -338,13 +338,15 @@ class SurfaceContact:
         if self.x_last is None:
             return out
         x = self.x_last
-        for st in self.stages:
-            xc = x[st.cand]
+        for st, cn in zip(self.stages, self.cand_near):
+            xc = x[self.near[cn]]  # only points near a collider surface can touch it
+            if len(xc) == 0:
+                continue
             phi, n = st.collider.sdf_world(st.pose, xc)
             hit = phi < 0
             if not hit.any():
                 continue
-            f = -(self.k_a[st.cand][hit] * phi[hit])[:, None] * n[hit]  # on the object, outward
+            f = -(self.k_a[self.near[cn]][hit] * phi[hit])[:, None] * n[hit]  # on the object
             out[st.name] = ContactInfo(True, int(hit.sum()), float(-phi[hit].min()),
                                        f.sum(axis=0), xc[hit].copy())
         return out

@@ -137,6 +137,26 @@ def fit_cubature(model: ElasticModel, G: sp.csr_matrix, f0: np.ndarray, poses: n
     return CubatureResult(elems, w[keep], float(np.linalg.norm(r) / bn))
 
 
+def _cofactor_det(F: np.ndarray):
+    """(m, 3, 3) cofactor J F^-T and (m,) J = det F from explicit 2x2 minors (no np.cross:
+    its per-call overhead dominated the step at a few hundred elements)."""
+    a, b, c = F[:, 0, 0], F[:, 0, 1], F[:, 0, 2]
+    d, e, f = F[:, 1, 0], F[:, 1, 1], F[:, 1, 2]
+    g, h, i = F[:, 2, 0], F[:, 2, 1], F[:, 2, 2]
+    C = np.empty_like(F)
+    C[:, 0, 0] = e * i - f * h
+    C[:, 0, 1] = f * g - d * i
+    C[:, 0, 2] = d * h - e * g
+    C[:, 1, 0] = c * h - b * i
+    C[:, 1, 1] = a * i - c * g
+    C[:, 1, 2] = b * g - a * h
+    C[:, 2, 0] = b * f - c * e
+    C[:, 2, 1] = c * d - a * f
+    C[:, 2, 2] = a * e - b * d
+    J = a * C[:, 0, 0] + b * C[:, 0, 1] + c * C[:, 0, 2]
+    return C, J
+
+
 class ReducedElastic:
     """E(q), dE/dq, d2E/dq2 (PSD-projected per element) of the subspace on cubature elements.
 
@@ -180,13 +200,24 @@ class ReducedElastic:
         """(c, 3, 3) F of the cubature elements at state q (n_dof,)."""
         return (self.G @ q + self.f0).reshape(-1, 3, 3)
 
+    def _psi_P(self, F: np.ndarray, grad: bool):
+        """Stable Neo-Hookean exactly as ``fem.elastic.StableNeoHookean`` (psi, and P)."""
+        mu, lm = self.model.law.mu, self.model.law.lam_
+        C, J = _cofactor_det(F)
+        Fv = F.reshape(-1, 9)
+        Ic = np.einsum("ij,ij->i", Fv, Fv)
+        psi = 0.5 * mu * (Ic - 3.0) - mu * (J - 1.0) + 0.5 * lm * (J - 1.0) ** 2
+        if not grad:
+            return psi, None
+        return psi, mu * Fv + (lm * (J - 1.0) - mu)[:, None] * C.reshape(-1, 9)
+
     def energy(self, q: np.ndarray) -> float:
-        psi, _, _ = self.model.law.terms(self.deformation_gradients(q), hessian=False)
+        psi, _ = self._psi_P(self.deformation_gradients(q), False)
         return float(self.wvol @ psi)
 
     def energy_gradient(self, q: np.ndarray) -> tuple[float, np.ndarray]:
-        psi, P, _ = self.model.law.terms(self.deformation_gradients(q), hessian=False)
-        return float(self.wvol @ psi), self.GT @ (self.wvol[:, None] * P.reshape(-1, 9)).ravel()
+        psi, P = self._psi_P(self.deformation_gradients(q), True)
+        return float(self.wvol @ psi), self.GT @ (self.wvol[:, None] * P).ravel()
 
     def energy_gradient_hessian(self, q: np.ndarray, project: bool = True):
         """(E, g (d,), H (d, d) dense)."""

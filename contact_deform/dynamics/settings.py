@@ -18,6 +18,7 @@ class SimConfig:
     newton_iterations: int = 4
     newton_tolerance: float = 1e-10
     line_search_steps: int = 8
+    max_newton_step: float = 0.02
     elastic_hessian_every: int = 1
     contact_stiffness: float = 2.0e7
     damping_mass: float = 0.5

@@ -21,7 +21,7 @@ without the learned fields, then held; the failed output is never returned as ok
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
@@ -29,7 +29,6 @@ import scipy.sparse as sp
 
 from ..errors import ConfigError, SceneError
 from ..geometry import Pose, axis_angle_to_matrix, matrix_to_axis_angle
-from ..subspace.base import FRAME
 from .contact import ColliderStage, ContactInfo, PointBasis, RadialField, SurfaceContact
 from .reduced import ReducedElastic
 from .settings import SimConfig
@@ -121,6 +120,9 @@ class Simulator:
         self.o_surf = Ek @ sub.offset  # (3k,)
         self.W_surf = sp.csr_matrix(scene.render_weights())  # (k, H) Eq. 4 weights
         self.point_basis = PointBasis.from_csr(self.B_surf, self.o_surf)
+        self._col_max = np.asarray(abs(self.B_surf).max(axis=0).todense()).ravel()  # (d,)
+        k = surf.n_vertices
+        self._probe = self.point_basis.take(np.unique(np.linspace(0, k - 1, min(k, 512)).astype(int)))
         self.surface_faces = np.asarray(surf.faces)
         self.rest_vertices = (self.B_surf @ self.q_rest + self.o_surf).reshape(-1, 3)
         self.areas = _vertex_areas(self.rest_vertices, self.surface_faces)  # (k,) [m^2]
@@ -136,9 +138,9 @@ class Simulator:
         self._add_springs(cfg.bone_spring_frequency if not cfg.kinematic_bones else 0.0,
                           self.bone_dofs)
         self._add_springs(cfg.tether_frequency, ~self.bone_dofs & self.free)
-        self._size = float(np.linalg.norm(np.ptp(self.rest_vertices, axis=0)))
-        self.stats = {"steps": 0, "recovered": 0, "fallback": 0, "failed": 0}
+        self.stats = {"steps": 0, "recovered": 0, "fallback": 0, "failed": 0}  # cumulative
         self._He = None  # (d, d) lagged elastic Hessian
+        self.last_failure = ""  # why the last rejected attempt was rejected (diagnostics)
         self._n_substeps = 0
         self.reset()
 
@@ -179,7 +181,8 @@ class Simulator:
         self.poses = {n: far for n in self.collider_names}
         self._prev_poses = dict(self.poses)
         self._prev_target = self.q_target.copy()
-        self.vertices = self.rest_vertices.copy()
+        self.vertices = (self.B_surf @ self.q + self.o_surf).reshape(-1, 3)  # (k, 3) last output
+        self._He = None
 
     def _target(self, angles: np.ndarray) -> np.ndarray:
         """(d,) state: bones at FK(angles), other handles at rest."""
@@ -216,6 +219,7 @@ class Simulator:
         attempts = [(cfg.substeps, True, False), (cfg.substeps * cfg.recovery_substeps, True, True),
                     (cfg.substeps * cfg.recovery_substeps, False, True)]
         res = None
+        self._start_q = state[0]
         for n_sub, use_fields, retry in attempts:
             self.q, self.v = state[0].copy(), state[1].copy()
             out = self._advance(n_sub, use_fields)
@@ -258,6 +262,7 @@ class Simulator:
                 q_new, contact, it = self._substep(h, poses, q_t, use_fields)
             nit += it
             if q_new is None:
+                self.last_failure = "newton: non-finite or no descent"
                 return None
             self.v = (q_new - self.q) / h
             self.q = q_new
@@ -270,20 +275,30 @@ class Simulator:
             contacts = contact.report(self.collider_names)
         # plausibility (Sec. 4 "stability is part of the method")
         if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(self.v))):
+            self.last_failure = "non-finite output"
             return None
         allowed = cfg.max_vertex_step
-        dq_t = self.q_target - self._prev_target
-        if np.any(dq_t):  # commanded (joint target) motion is not implausible by itself
-            allowed += float(np.abs(self.B_surf @ dq_t).max())
-        if np.max(np.abs(xs - self.vertices)) > allowed:
+        if self.bone_dofs.any():  # motion toward the commanded pose is not implausible
+            goal = np.where(self.bone_dofs, self._start_q - self.q_target, 0.0)
+            allowed += float(np.abs(self._probe.apply(goal) - self._probe.off).max())
+        moved = float(np.max(np.abs(xs - self.vertices)))
+        if moved > allowed:
+            self.last_failure = f"a vertex moved {moved:.4g} m in one frame (limit {allowed:.4g} m)"
             return None
-        if 0.5 * self.v @ self.M @ self.v > cfg.max_kinetic_energy:
+        ke = 0.5 * self.v @ self.M @ self.v
+        if ke > cfg.max_kinetic_energy:
+            self.last_failure = f"kinetic energy {ke:.4g} J (limit {cfg.max_kinetic_energy:.4g} J)"
             return None
         return xs, contacts, umax, nf, nit
 
     def _contact_stage(self, q_pred: np.ndarray, poses: dict, use_fields: bool):
         """SurfaceContact over the points a collider can reach this substep, or None."""
         cfg = self.config
+        if cfg.culling:  # a cheap first test on last frame's box, grown by this step's motion
+            grow = cfg.reach_margin + float(np.abs(self.point_basis_motion(q_pred)))
+            lo, hi = self.vertices.min(axis=0) - grow, self.vertices.max(axis=0) + grow
+            if not any(self._may_reach(n, poses[n], lo, hi, use_fields) for n in self.collider_names):
+                return None
         xs = (self.B_surf @ q_pred + self.o_surf).reshape(-1, 3)
         lo, hi = xs.min(axis=0), xs.max(axis=0)
         frames = None
@@ -291,11 +306,8 @@ class Simulator:
         for name in self.collider_names:
             col, pose = self.scene.colliders[name], poses[name]
             fld = self.fields[name] if use_fields else None
-            reach = col.radius + cfg.reach
-            if fld is not None and getattr(fld, "reach", None):
-                reach = float(fld.reach)
+            reach, bound = self._reach(name, use_fields)
             if cfg.culling:
-                bound = max(reach, col.radius) + cfg.reach_margin
                 gap = np.maximum(np.maximum(lo - pose.t, pose.t - hi), 0.0)
                 if gap @ gap > bound * bound:  # the bounding sphere cannot reach the object's box
                     continue
@@ -314,7 +326,7 @@ class Simulator:
             cands.append(idx)
         if not stages:
             return None
-        active = np.unique(np.concatenate(cands))
+        active = cands[0] if len(cands) == 1 else np.unique(np.concatenate(cands))
         for st in stages:
             if st.field is not None:
                 st.W = self.W_surf[st.cand]
@@ -323,6 +335,26 @@ class Simulator:
                               cfg.contact_stiffness, cfg.taper_width,
                               linearised=cfg.field_linearised,
                               hessian_rows=cfg.contact_hessian_rows, near=cfg.reach_margin)
+
+    def point_basis_motion(self, q: np.ndarray) -> float:
+        """A bound on how far any render point moves from the current state to q [m]:
+        sum over dofs of |dq| x the largest basis entry of that dof (precomputed)."""
+        return float(self._col_max @ np.abs(q - self.q))
+
+    def _reach(self, name: str, use_fields: bool) -> tuple[float, float]:
+        """(field reach about the collider origin, candidate radius) [m]: the field's own
+        reach (checkpoint meta) or collider radius + config.reach; plus reach_margin."""
+        col = self.scene.colliders[name]
+        fld = self.fields[name] if use_fields else None
+        reach = float(fld.reach) if fld is not None and getattr(fld, "reach", None) else \
+            col.radius + self.config.reach
+        return reach, max(reach, col.radius) + self.config.reach_margin
+
+    def _may_reach(self, name: str, pose: Pose, lo, hi, use_fields: bool) -> bool:
+        """Can collider ``name``'s bounding sphere (plus reach) touch the box [lo, hi]?"""
+        bound = self._reach(name, use_fields)[1]
+        gap = np.maximum(np.maximum(lo - pose.t, pose.t - hi), 0.0)
+        return bool(gap @ gap <= bound * bound)
 
     def _limit(self, fld) -> float:
         if fld is None:
@@ -354,6 +386,7 @@ class Simulator:
             if grad:
                 if refresh[0]:  # modified Newton: the elastic Hessian is lagged (see SimConfig)
                     Ee, ge, self._He = self.elastic.energy_gradient_hessian(q)
+                    self._q_He = q.copy()
                     refresh[0] = False
                 else:
                     Ee, ge = self.elastic.energy_gradient(q)
@@ -373,7 +406,8 @@ class Simulator:
             return (E, g, H) if grad else E
 
         every = self.config.elastic_hessian_every
-        refresh = [self._He is None or every <= 1 or self._n_substeps % every == 0]
+        refresh = [self._He is None or every <= 1 or (
+            self._n_substeps % every == 0 and self.point_basis_motion(self._q_He) > 1e-5)]
         self._n_substeps += 1
         it = 0
         for it in range(1, cfg.newton_iterations + 1):
@@ -393,7 +427,12 @@ class Simulator:
                 return None, contact, it
             if 0.5 * dec < cfg.newton_tolerance:
                 break
-            alpha = 1.0
+            # trust region: no Newton step moves a (probe) surface point further than
+            # max_newton_step, so the solve stays near the current minimum
+            dfull = np.zeros_like(q)
+            dfull[free] = dx
+            motion = float(np.abs(self._probe.apply(dfull) - self._probe.off).max())
+            alpha = min(1.0, cfg.max_newton_step / max(motion, 1e-300))
             accepted = False
             for _ in range(cfg.line_search_steps + 1):
                 qn = q.copy()

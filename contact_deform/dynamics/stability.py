@@ -5,7 +5,8 @@ figures. Pass criteria (all cases): every returned vertex finite; no frame held 
 frame must be recovered by substeps or the subspace-only fallback, and is counted); the
 learned displacement |u| <= 1.5 x the field's largest training displacement; remaining
 penetration <= the deepest commanded intrusion + 1 mm. Case-specific: the long run's
-kinetic + elastic energy in its last press period <= 1.5 x that in its second (no growth); the
+kinetic + elastic energy over its last input period <= 1.5 x that over its second
+(no growth); the
 teleport recovers (per-frame motion < 2 mm and penetration <= 1.2 x its settled value
 + 0.5 mm, from then on) within
 ``TELEPORT_RECOVERY_FRAMES`` frames.
@@ -44,6 +45,7 @@ class Recorder:
     max_pen: float = 0.0
     max_frame_motion: float = 0.0
     step_ms: list = field(default_factory=list)
+    cpu_ms: list = field(default_factory=list)
     energy: list = field(default_factory=list)
     pen_series: list = field(default_factory=list)
     motion_series: list = field(default_factory=list)
@@ -63,19 +65,23 @@ class Recorder:
         self.prev = res.vertices
         self.max_frame_motion = max(self.max_frame_motion, mot)
         self.step_ms.append(res.step_seconds * 1e3)
+        self.cpu_ms.append(res.cpu_seconds * 1e3)
         self.energy.append(sim.kinetic_energy() + sim.elastic_energy())
         self.pen_series.append(pen)
         self.motion_series.append(mot)
 
     def figures(self) -> dict:
         ms = np.asarray(self.step_ms)
+        cm = np.asarray(self.cpu_ms)
         return {"frames": self.frames, "nonfinite_frames": self.nonfinite,
                 "held_frames": self.not_ok, "recovered_frames": self.recovered,
                 "fallback_frames": self.fallback, "max_contact_displacement_mm": 1e3 * self.max_u,
                 "max_penetration_mm": 1e3 * self.max_pen,
                 "max_frame_motion_mm": 1e3 * self.max_frame_motion,
                 "step_ms_median": float(np.median(ms)) if len(ms) else 0.0,
-                "step_ms_p99": float(np.percentile(ms, 99)) if len(ms) else 0.0}
+                "step_ms_p99": float(np.percentile(ms, 99)) if len(ms) else 0.0,
+                "step_cpu_ms_median": float(np.median(cm)) if len(cm) else 0.0,
+                "step_cpu_ms_p99": float(np.percentile(cm, 99)) if len(cm) else 0.0}
 
 
 def synthetic_fields(scene) -> dict:
@@ -172,7 +178,7 @@ def case_fast_sweep(h: Harness, small: bool):
     name = list(h.scene.colliders)[0]
     sim, rec = h.make(), Recorder()
     col = h.scene.colliders[name]
-    d = 0.5 * h.depth(name)
+    d = h.depth(name)  # the largest training depth, below the target's surface height
     speed = 2.0  # m/s, inputs at the frame rate (90 Hz)
     x0, x1 = h.lo[0] - col.radius - 0.02, h.hi[0] + col.radius + 0.02
     n = int(np.ceil((x1 - x0) / (speed * sim.config.dt))) + 1
@@ -251,16 +257,9 @@ def case_long_run(h: Harness, small: bool, steps: int):
             sim.set_joint_targets({j: 0.3 * np.sin(ph / 3) for j in joints})
         res = sim.step()
         rec.add(sim, res)
-        if len(rec.step_ms) > 4096:  # keep memory flat on 100k steps
-            rec.step_ms = rec.step_ms[-2048:]
-            rec.pen_series, rec.motion_series = [], []
-        if len(rec.energy) > 8192:
-            e = np.asarray(rec.energy)
-            rec.energy = list(e[: len(e) // 2].reshape(-1, 2).max(axis=1)) + list(e[len(e) // 2:])
     ok, fig = _verdict(h, rec, d, [name])
     e = np.asarray(rec.energy)
-    step = max(1, steps // len(e))  # long runs keep pairwise maxima of old samples
-    per = max(1, period // step)
+    per = 3 * period if joints else period  # one period of every input (press and joints)
     first_w = e[per:2 * per] if len(e) >= 3 * per else e[:per]  # after the first press
     first, last = float(first_w.max()), float(e[-per:].max())
     fig.update(steps=steps, energy_second_period_max_J=first, energy_last_period_max_J=last,
@@ -277,7 +276,7 @@ def case_ood_pose(h: Harness, small: bool):
     lim = np.asarray(sk.limits, float)
     beyond = lim[:, 1] + 0.5 * (lim[:, 1] - lim[:, 0])  # half a range past the upper limit
     d = h.depth(name)
-    n = 20 if small else 80
+    n = 30 if small else 90
     for i in range(n + 20):
         s = min(i / n, 1.0)
         sim.set_joint_targets(dict(zip(sim.joint_names, s * beyond)))
@@ -334,7 +333,8 @@ def run_suite(scene_names, variant: str = "full", small: bool = False, long_step
             log(f"  {c:15s} {'PASS' if ok else 'FAIL'}  {fig['frames']} frames, "
                 f"max pen {fig['max_penetration_mm']:.2f} mm, max |u| "
                 f"{fig['max_contact_displacement_mm']:.2f} mm, recovered {fig['recovered_frames']}, "
-                f"fallback {fig['fallback_frames']}, {fig['step_ms_median']:.2f} ms/step")
+                f"fallback {fig['fallback_frames']}, {fig['step_ms_median']:.2f} ms/step wall, "
+                f"{fig['step_cpu_ms_median']:.2f} CPU")
     passed = all(f["passed"] for c in out.values() for f in c.values())
     out["summary"] = {"passed": passed, "variant": variant, "small": small,
                       "long_steps": long_steps, "scenes": list(scene_names)}
@@ -347,7 +347,8 @@ def to_markdown(res: dict) -> str:
              f"Overall: **{'PASS' if s['passed'] else 'FAIL'}**. Long run: {s['long_steps']} steps. "
              "Criteria: module docstring of contact_deform/dynamics/stability.py.", "",
              "| case | scene | pass | frames | max pen. [mm] | max abs(u) [mm] | recovered | fallback "
-             "| held | step ms (median / p99) | notes |", "|" + "---|" * 11]
+             "| held | step ms wall (median / p99) | step ms CPU (median / p99) | notes |",
+             "|" + "---|" * 12]
     for c in CASES:
         for sc, f in res.get(c, {}).items():
             notes = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in f.items()
@@ -356,5 +357,6 @@ def to_markdown(res: dict) -> str:
             lines.append(f"| {c} | {sc} | {'yes' if f['passed'] else 'NO'} | {f['frames']} | "
                          f"{f['max_penetration_mm']:.2f} | {f['max_contact_displacement_mm']:.2f} | "
                          f"{f['recovered_frames']} | {f['fallback_frames']} | {f['held_frames']} | "
-                         f"{f['step_ms_median']:.2f} / {f['step_ms_p99']:.2f} | {notes} |")
+                         f"{f['step_ms_median']:.2f} / {f['step_ms_p99']:.2f} | "
+                         f"{f['step_cpu_ms_median']:.2f} / {f['step_cpu_ms_p99']:.2f} | {notes} |")
     return "\n".join(lines) + "\n"

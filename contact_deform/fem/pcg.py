@@ -144,14 +144,15 @@ def projected_pcg(A: sp.spmatrix, b: np.ndarray, S, M, rtol: float, atol: float,
     Hessian far from equilibrium): on a direction of non-positive curvature CG stops and
     returns the current iterate, or the preconditioned residual if that is still zero
     (truncated Newton-CG, Steihaug 1983: both are descent directions for -b = gradient).
-    Returns (x (N,), iterations, final residual norm)."""
+    Returns (x (N,), iterations, final residual norm, negative_curvature: bool)."""
     x = np.zeros_like(b) if x0 is None else S(x0)
     r = S(b - A @ x) if x0 is not None else S(b)
     rn = np.linalg.norm(r)
     stop = max(rtol * rn, atol)
     if rn <= stop:
-        return x, 0, rn
+        return x, 0, rn, False
     z = S(M(r))
+    negative = False
     p = z.copy()
     rz = float(r @ z)
     it = 0
@@ -159,6 +160,7 @@ def projected_pcg(A: sp.spmatrix, b: np.ndarray, S, M, rtol: float, atol: float,
         q = S(A @ p)
         pq = float(p @ q)
         if not pq > 0:  # negative curvature: truncate
+            negative = True
             if it == 1 and x0 is None:
                 x = p.copy()
             break
@@ -172,4 +174,4 @@ def projected_pcg(A: sp.spmatrix, b: np.ndarray, S, M, rtol: float, atol: float,
         rz_new = float(r @ z)
         p = z + (rz_new / rz) * p
         rz = rz_new
-    return x, it, rn
+    return x, it, rn, negative

@@ -11,6 +11,14 @@ Problem: minimise E(d) = E_elastic(x_s + d) + E_contact(x_s + d) over the free d
 (Dirichlet nodes / dofs eliminated: d = 0 there), optionally subject to C^T d = 0 with
 C = U restricted to the free dofs.
 
+Newton step: CG on the exact Hessian (elastic + penalty with the collider-curvature term),
+preconditioned by a factor of the PSD-projected Hessian (per-element analytic eigenvalue
+clamp + Gauss-Newton contact blocks), kept across iterations and solves while CG stays
+cheap. Clamped-only Newton converged linearly here (near rest the twist modes of compressed
+stable Neo-Hookean elements are indefinite, and clamping them changed the Hessian action
+along the Newton direction by ~50%); where the exact Hessian shows negative curvature
+(far from equilibrium) the step is recomputed with the projected one.
+
 Convergence (documented criteria, all in ``SolverSettings``):
   residual  ||S g||_2 <= newton_rtol * f_scale, where g is the gradient of the total
             energy on the free dofs, S the null-space projector (I for the full solve) and
@@ -68,6 +76,8 @@ class SolverSettings:
     penalty: float | None = None  # penalty stiffness k [Pa/m]; None: penalty_scale * E / h
     penalty_scale: float = 100.0
     area_weighted: bool = True  # a_i = lumped rest surface area; False: a_i = 1, k in N/m
+    smoothing: float = 0.01  # C2 penalty smoothing width eps, relative to the mean edge
+    #                          length h (contact.py); 0 on strongly graded meshes (Hertz)
     curvature: bool = True  # add the collider-curvature term to the contact Hessian operator
     load_steps: int = 1  # split a single pose into this many depth steps (warm-started)
     ls_c1: float = 1e-4  # Armijo constant of the backtracking line search
@@ -156,7 +166,8 @@ class ContactProblem:
     def set_contact(self, x_base: np.ndarray, collider: Collider, pose: Pose) -> None:
         self.x_base = np.asarray(x_base, dtype=np.float64).reshape(self.n, 3)
         self.contact = PenaltyContact(collider, pose, self.k, self.areas,
-                                      curvature=self.settings.curvature)
+                                      curvature=self.settings.curvature,
+                                      smoothing=self.settings.smoothing * self.h)
 
     def positions(self, d: np.ndarray) -> np.ndarray:
         x = self.x_base.ravel().copy()
@@ -169,9 +180,9 @@ class ContactProblem:
 
     def evaluate(self, d: np.ndarray):
         """(E, g (N_f,), A (N_f, N_f) csr operator, A_pre (N_f, N_f) csr PSD for the
-        preconditioner (a callable building it on demand in "exact" mode), contact forces (s, 3), penetration (s,), f_scale): f_scale = sum of
-        nodal |contact force| + sum of nodal |elastic force| on the free dofs (the force
-        magnitude the convergence criterion is relative to)."""
+        preconditioner (a callable building it on demand in "exact" mode), contact forces
+        (s, 3), penetration (s,), f_scale): f_scale = sum of nodal |contact force| + sum of
+        nodal |elastic force| on the free dofs (what the convergence test is relative to)."""
         st = self.settings
         x = self.positions(d)
         exact = st.hessian == "exact"
@@ -226,15 +237,25 @@ class LinearSolver:
         return LUPreconditioner(A_pre, shift)
 
     def __call__(self, A, A_pre, b, rtol, atol):
+        """Solve A p = b on the filtered space; where A shows negative curvature (far from
+        equilibrium) the step is recomputed with the PSD matrix A_pre (projected Newton)."""
         s = self.s
         reuse = (self.M is not None and s.refactor_cg_iterations > 0
                  and self.last_cg <= s.refactor_cg_iterations)
+        A_mat = None
         if not reuse:
-            self.M = self._make(A_pre)
-        x, it, rn = projected_pcg(A, b, self.S, self.M, rtol, atol, s.cg_max_iterations)
+            A_mat = A_pre() if callable(A_pre) else A_pre
+            self.M = self._make(A_mat)
+        x, it, rn, neg = projected_pcg(A, b, self.S, self.M, rtol, atol, s.cg_max_iterations)
         if reuse and it >= s.cg_max_iterations:  # the lagged preconditioner failed: refresh
-            self.M = self._make(A_pre)
-            x, it2, rn = projected_pcg(A, b, self.S, self.M, rtol, atol, s.cg_max_iterations)
+            A_mat = A_pre() if callable(A_pre) else A_pre
+            self.M = self._make(A_mat)
+            x, it2, rn, neg = projected_pcg(A, b, self.S, self.M, rtol, atol, s.cg_max_iterations)
+            it += it2
+        if neg and A_pre is not A:
+            A_mat = A_mat if A_mat is not None else (A_pre() if callable(A_pre) else A_pre)
+            x, it2, rn, _ = projected_pcg(A_mat, b, self.S, self.M, rtol, atol,
+                                          s.cg_max_iterations)
             it += it2
         self.last_cg = it
         return x, it
@@ -424,6 +445,14 @@ class NullSpaceSolver:
             out.append(r)
             d = r.d
         return out
+
+
+def solve_nullspace(mesh: TetMesh, material: Material, basis: sp.spmatrix, fixed_nodes,
+                    x_s: np.ndarray, collider: Collider, pose,
+                    settings: SolverSettings | None = None, d0=None) -> FemResult:
+    """One null-space solve (builds a NullSpaceSolver; keep one for many solves)."""
+    return NullSpaceSolver(mesh, material, basis, fixed_nodes, settings).solve(
+        x_s, collider, pose, d0)
 
 
 def solve_lagrange(mesh: TetMesh, material: Material, basis: sp.spmatrix, fixed_nodes,

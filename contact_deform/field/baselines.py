@@ -135,6 +135,10 @@ def train_object_space(samples, subspace, config: ObjectSpaceConfig, cfg: TrainC
     cs = torch.as_tensor(c_std, **f32)
     Dres = torch.as_tensor(((D - mean) - C @ basis), **f32).pow(2).sum(1)  # PCA residual
     c2 = float((C[tr] ** 2).sum(1).mean()) + 1e-30  # loss scale: mean squared displacement
+    # per-sample weights as for the field (TrainConfig.relative_weighting): 1 / |d|^2
+    dsq = np.maximum((D ** 2).sum(1), 1e-30)
+    sw = 1.0 / dsq if cfg.relative_weighting else np.ones(len(D))
+    swt = torch.as_tensor(sw / sw[tr].mean(), **f32)
     opt = torch.optim.Adam(mlp.parameters(), lr=cfg.lr)
     idx_tr = np.flatnonzero(tr)
     rng = np.random.default_rng(cfg.seed)
@@ -152,7 +156,7 @@ def train_object_space(samples, subspace, config: ObjectSpaceConfig, cfg: TrainC
             gr["lr"] = lr
         for b in np.array_split(rng.permutation(idx_tr), max(1, len(idx_tr) // bs)):
             ix = torch.as_tensor(b, device=dev)
-            loss = ((mlp(Xt[ix]) * cs - Ct[ix]) ** 2).sum(1).mean() / c2
+            loss = (((mlp(Xt[ix]) * cs - Ct[ix]) ** 2).sum(1) * swt[ix]).mean() / c2
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

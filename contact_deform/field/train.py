@@ -32,6 +32,8 @@ class TrainConfig:
     edge_fraction: float = 0.25  # share of each batch spent on edge pairs
     near_threshold: float = 0.01  # |r| > this x the sample's max |r|: "near contact"
     far_fraction: float = 0.1  # share of far (target ~ 0) nodes / edges kept per sample
+    relative_weighting: bool = True  # weight each sample by 1 / its mean |r|^2 (the
+    # evaluation's error is relative per sample: shallow contacts count as much as deep)
     val_fraction: float = 0.2  # share of configurations held out
     patience: int = 30  # epochs without validation improvement before stopping
     max_steps_per_epoch: int = 100  # 0: full passes; caps the CPU cost on large sets
@@ -81,6 +83,7 @@ class FieldData:
     reach: float  # largest |z| of a near-contact node [m] (the field's support)
     max_displacement: float = 0.0  # largest target |r| [m]
     n_samples: int = 0
+    sample_weight: np.ndarray | None = None  # (S,) loss weight per sample, mean 1
 
 
 def build_data(samples, mesh, subspace, cfg: TrainConfig) -> FieldData:
@@ -91,7 +94,7 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig) -> FieldData:
     n = mesh.n_nodes
     rels, groups, cfgs, locs = [], [], [], []
     nd, ea, eb = [], [], []
-    reach_z, rmax = [], 0.0
+    reach_z, rmax, msq = [], 0.0, []
     for s, smp in enumerate(samples):
         r = np.asarray(smp["r"], np.float64)
         if r.shape != (n, 3):
@@ -103,6 +106,7 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig) -> FieldData:
         locs.append(int(smp["contact_node"]))
         mag = np.linalg.norm(r, axis=1)
         rmax = max(rmax, float(mag.max()))
+        msq.append(float(np.mean(mag ** 2)))
         near = mag > cfg.near_threshold * max(mag.max(), 1e-12)
         keep = near | (rng.random(n) < cfg.far_fraction)
         idx = np.flatnonzero(keep)
@@ -122,8 +126,10 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig) -> FieldData:
     cfgs, locs = np.array(cfgs), np.array(locs)
     groups = cfgs if len(np.unique(cfgs)) > 1 else locs
     W = subspace.weights.toarray()
+    msq = np.maximum(np.array(msq), 1e-12 * max(max(msq), 1e-30))
+    sw = 1.0 / msq if cfg.relative_weighting else np.ones(len(msq))
     return FieldData(np.stack(rels), W, cat(nd), cat(ea), cat(eb), groups,
-                     float(max(reach_z) if reach_z else 0.0), rmax, len(rels))
+                     float(max(reach_z) if reach_z else 0.0), rmax, len(rels), sw / sw.mean())
 
 
 def split_groups(groups: np.ndarray, fraction: float, seed: int) -> np.ndarray:
@@ -142,6 +148,8 @@ class _Tensors:
     def __init__(self, data: FieldData, mask_s: np.ndarray, norm: Normalisation, dev):
         f32 = dict(dtype=torch.float32, device=dev)
         self.fn = torch.as_tensor((data.rel - norm.rel_mean) / norm.rel_std, **f32)
+        sw = data.sample_weight if data.sample_weight is not None else np.ones(len(data.rel))
+        self.sw = torch.as_tensor(sw / max(sw[mask_s].mean(), 1e-30) if mask_s.any() else sw, **f32)
         self.W = torch.as_tensor(data.W, **f32)
 
         def pts(p: Points):
@@ -165,10 +173,10 @@ def _predict(model: ContactField, T: _Tensors, p, sel) -> torch.Tensor:
 def loss_terms(model: ContactField, T: _Tensors, sel_n, sel_e, edge_weight: float) -> dict:
     """Named loss terms (normalised units): node_l2, edge_l2, total."""
     en = _predict(model, T, T.nodes, sel_n) - T.nodes[3][sel_n]
-    node_l2 = (en ** 2).sum(1).mean()
+    node_l2 = ((en ** 2).sum(1) * T.sw[T.nodes[0][sel_n]]).mean()
     if sel_e is not None and len(sel_e):
         da = _predict(model, T, T.ea, sel_e) - _predict(model, T, T.eb, sel_e)
-        edge_l2 = ((da - (T.ea[3][sel_e] - T.eb[3][sel_e])) ** 2).sum(1).mean()
+        edge_l2 = (((da - (T.ea[3][sel_e] - T.eb[3][sel_e])) ** 2).sum(1) * T.sw[T.ea[0][sel_e]]).mean()
     else:
         edge_l2 = torch.zeros((), device=en.device)
     return {"node_l2": node_l2, "edge_l2": edge_l2, "total": node_l2 + edge_weight * edge_l2}
@@ -176,25 +184,29 @@ def loss_terms(model: ContactField, T: _Tensors, sel_n, sel_e, edge_weight: floa
 
 @torch.no_grad()
 def evaluate_split(model: ContactField, T: _Tensors, edge_weight: float, chunk: int = 65536) -> dict:
-    """Loss terms over a whole split plus the relative L2 error ||r - r_gt|| / ||r_gt|| of
-    the node points (in metres: the same in normalised units per axis scale aside)."""
-    out = {"node_l2": 0.0, "edge_l2": 0.0}
-    se = sr = 0.0
+    """The loss terms over a whole split (weighted as in training), and the relative L2 error
+    of the node points: pooled (rel_l2 = ||r - r_gt|| / ||r_gt|| over all points) and the
+    mean over samples of each sample's (rel_mean, as the evaluation reports it)."""
     dev = T.nodes[0].device
+    S = len(T.sw)
+    se, sr = torch.zeros(S, device=dev, dtype=torch.float64), torch.zeros(S, device=dev, dtype=torch.float64)
+    node = edge = 0.0
     for a in range(0, T.n_nodes, chunk):
         sel = torch.arange(a, min(a + chunk, T.n_nodes), device=dev)
-        e = _predict(model, T, T.nodes, sel) - T.nodes[3][sel]
-        out["node_l2"] += float((e ** 2).sum())
-        se += float(((e * model.r_std) ** 2).sum())
-        sr += float(((T.nodes[3][sel] * model.r_std) ** 2).sum())
+        sid = T.nodes[0][sel]
+        err = _predict(model, T, T.nodes, sel) - T.nodes[3][sel]
+        node += float(((err ** 2).sum(1) * T.sw[sid]).sum())
+        se.index_add_(0, sid, ((err * model.r_std) ** 2).sum(1).double())
+        sr.index_add_(0, sid, ((T.nodes[3][sel] * model.r_std) ** 2).sum(1).double())
     for a in range(0, T.n_edges, chunk):
         sel = torch.arange(a, min(a + chunk, T.n_edges), device=dev)
         d = _predict(model, T, T.ea, sel) - _predict(model, T, T.eb, sel)
-        out["edge_l2"] += float(((d - (T.ea[3][sel] - T.eb[3][sel])) ** 2).sum())
-    out["node_l2"] /= max(T.n_nodes, 1)
-    out["edge_l2"] /= max(T.n_edges, 1)
+        edge += float((((d - (T.ea[3][sel] - T.eb[3][sel])) ** 2).sum(1) * T.sw[T.ea[0][sel]]).sum())
+    out = {"node_l2": node / max(T.n_nodes, 1), "edge_l2": edge / max(T.n_edges, 1)}
     out["total"] = out["node_l2"] + edge_weight * out["edge_l2"]
-    out["rel_l2"] = math.sqrt(se / sr) if sr > 0 else float("nan")
+    has = sr > 0
+    out["rel_l2"] = float(torch.sqrt(se.sum() / sr.sum())) if bool(has.any()) else float("nan")
+    out["rel_mean"] = float(torch.sqrt(se[has] / sr[has]).mean()) if bool(has.any()) else float("nan")
     return out
 
 

@@ -33,6 +33,9 @@ CLOUD_TYPE = "sensor_msgs/msg/PointCloud2"
 MESH_TYPE = "shape_msgs/msg/Mesh"
 DIAG_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
 MAX_ANGULAR_SPEED = 4 * np.pi  # [rad/s] a rotating collider is approached at most this fast
+INPUT_COUNTERS = {"malformed", "wrong_frame", "non_finite", "bad_quaternion", "future_stamp",
+                  "stamp_backwards", "teleport", "stale", "length_mismatch", "empty",
+                  "unknown_joint", "unknown_collider"}  # the rest: simulation counters
 TELEPORT_STEPS = 5  # a jump beyond this many steps at max_collider_speed is a teleport
 # The node's QoS (node.py) as rosbag2 stores them in offered_qos_profiles.
 QOS_RECORD = {"reliable": qos_dict("reliable", "volatile", 5),
@@ -338,7 +341,9 @@ class NodeCore:
         s = self.summary()
         lag_ms = (now_ns - self.stamp_ns()) * 1e-6
         slow = self.achieved_rate < 0.9 * self.cfg.sim_rate and self.stats.steps > self.cfg.sim_rate
-        errors = sum(v for k, v in self.counters.items() if k not in ("poses", "joint_states"))
+        errors = sum(v for k, v in self.counters.items() if k in INPUT_COUNTERS)
+        sim_counts = {k: v for k, v in sorted(self.counters.items())
+                      if k not in INPUT_COUNTERS and k not in ("poses", "joint_states")}
         sim_vals = {"steps": s["steps"], "sim_time_s": f"{s['sim_time_s']:.4f}",
                     "target_rate_hz": self.cfg.sim_rate,
                     "achieved_rate_hz": f"{self.achieved_rate:.2f}",
@@ -346,7 +351,7 @@ class NodeCore:
                     "step_ms_p99": f"{s['step_ms_p99']:.3f}", "step_ms_max": f"{s['step_ms_max']:.3f}",
                     "lag_ms": f"{lag_ms:.1f}",
                     "max_displacement_m": f"{s['max_displacement_m']:.5f}",
-                    "vertices": self.n_vertices, **self.extra_status}
+                    "vertices": self.n_vertices, **sim_counts, **self.extra_status}
         if not self.wall_times:
             for k in ("step_ms_median", "step_ms_p99", "step_ms_max"):
                 sim_vals.pop(k)
@@ -358,7 +363,8 @@ class NodeCore:
              "below target rate" if slow else "ok", sim_vals),
             (1 if (stale or errors) else 0, "contact_deform: inputs",
              ("stale: " + ", ".join(stale)) if stale else ("rejected inputs" if errors else "ok"),
-             {"stale": ",".join(stale), **{k: v for k, v in sorted(self.counters.items())}}),
+             {"stale": ",".join(stale), **{k: v for k, v in sorted(self.counters.items())
+                                           if k in INPUT_COUNTERS or k in ("poses", "joint_states")}}),
         ]
         contacts = self.last_result.contacts if self.last_result is not None else {}
         for name in self.colliders:

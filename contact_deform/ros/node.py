@@ -79,7 +79,12 @@ class ContactDeformNode(Node):
                 _msg_class("sensor_msgs/msg/JointState"), t, self._on_joints, SENSOR, raw=True))
             self._record_topic(t, "sensor_msgs/msg/JointState", "sensor")
         self._publish(cfg.topic("mesh/topology"), self.core.topology(), self._now())
-        self.timer = self.create_timer(1.0 / cfg.sim_rate, self._tick)
+        # The clock: step k is due at t0 + (k + 1) dt. A timer at twice the sim rate runs due
+        # steps; a fresh pose runs the next step up to input_lead dt early, so the mesh
+        # follows the input with one step's latency instead of waiting for the tick.
+        self._lead_ns = int(cfg.input_lead * self.core.dt_ns)
+        self._max_lag_ns = int(cfg.max_lag * 1e9)
+        self.timer = self.create_timer(0.5 / cfg.sim_rate, self._tick)
         self.get_logger().info(
             f"scene {cfg.scene}/{cfg.variant}: {self.core.n_vertices} vertices at "
             f"{cfg.sim_rate:g} Hz; colliders {cfg.collider_topics()}"
@@ -125,7 +130,8 @@ class ContactDeformNode(Node):
     def _on_pose(self, name: str, topic: str, data: bytes) -> None:
         now = self._now()
         self._record(topic, data, now)
-        self.core.on_pose(name, data, now)
+        if self.core.on_pose(name, data, now) and self._lead_ns:
+            self._step_if_due(now, self._lead_ns)
 
     def _on_joints(self, data: bytes) -> None:
         now = self._now()
@@ -133,12 +139,27 @@ class ContactDeformNode(Node):
         self.core.on_joint_state(data, now)
 
     def _tick(self) -> None:
+        self._step_if_due(self._now(), 0)
+
+    def _step_if_due(self, now: int, lead_ns: int) -> None:
+        """Step when the next state's time t0 + (k + 1) dt <= now + lead_ns."""
+        core = self.core
         if self.done:
             return
+        if core.t0_ns is not None:
+            lag = now - core.stamp_ns()
+            if lag > self._max_lag_ns:  # too slow for real time: skip the clock ahead
+                skip = lag // core.dt_ns
+                core.t0_ns += skip * core.dt_ns
+                core.count("clock_skips")
+                core.count("skipped_steps", int(skip))
+                core.warn("clock_skip", f"simulation {lag * 1e-6:.0f} ms behind the clock: "
+                          f"skipping {skip} steps (step time above dt?)", now)
+            elif core.stamp_ns(core.stats.steps + 1) > now + lead_ns:
+                return
         if self.recorder is not None:
-            self.core.extra_status.update(self.recorder.status())
-        now = self._now()
-        for topic, data in self.core.step(now):
+            core.extra_status.update(self.recorder.status())
+        for topic, data in core.step(now):
             self._publish(topic, data, now)
         if self.recorder is not None and self.recorder.error and \
                 "recording_error_logged" not in self.core.extra_status:

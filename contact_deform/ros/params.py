@@ -29,6 +29,8 @@ class NodeConfig:
     allow_subspace_only: bool = False   # start without a field when a model fails to load
     sim_config: str = ""                # sim settings file (default config/sim.yaml)
     sim_rate: float = 90.0              # simulation steps per second (dt = 1 / sim_rate)
+    input_lead: float = 0.5             # a fresh pose runs the next step up to this x dt early
+    max_lag: float = 0.25               # [s] further behind the clock: skip ahead (counted)
     frame_id: str = "world"             # world frame: poses in any other frame are rejected
     colliders: list[str] = field(default_factory=lambda: ["cube"])  # "name" or "name=topic"
     joint_states_topic: str = "/joint_states"
@@ -40,7 +42,7 @@ class NodeConfig:
     record_path: str = ""               # MCAP bag directory ("" = no recording)
     record_marker: bool = True          # also record the (large) Marker stream
     record_compression: str = "none"    # none | lz4 | zstd
-    record_queue: int = 256             # recorder queue bound (messages; overflow is counted)
+    record_queue: int = 2048            # recorder queue bound (messages; overflow is counted)
     torch_device: str = "cpu"
     torch_threads: int = 1
     stale_timeout: float = 0.5          # input older than this [s] is held and flagged stale
@@ -56,7 +58,7 @@ class NodeConfig:
             bad.append(f"sim_rate={self.sim_rate!r} (expected > 0)")
         for k in ("mesh_rate", "marker_rate", "contact_marker_rate", "diagnostics_rate",
                   "stale_timeout", "max_future", "max_collider_speed", "quat_tolerance",
-                  "log_throttle"):
+                  "log_throttle", "input_lead", "max_lag"):
             v = getattr(self, k)
             if not (math.isfinite(v) and v >= 0):
                 bad.append(f"{k}={v!r} (expected >= 0)")

@@ -167,6 +167,7 @@ def main(argv: list[str] | None = None) -> int:
             rp.play(a.rate, a.keep_stamps, should_stop=lambda: not rclpy.ok())
             if not a.loop or not rclpy.ok():
                 break
+        time.sleep(0.25)  # let the last best-effort samples leave before the writers go
         err = rp.timing_errors_ms()
         if len(err):
             print(f"sent {len(err)} messages; timing error p50 {np.percentile(err, 50):.3f} ms, "
