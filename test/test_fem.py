@@ -343,3 +343,21 @@ def test_cli_fem_writes_npz_and_picture(tmp_path):
     assert 0 < np.abs(z["displacement"]).max() < 0.05
     assert main(["--scene", "jelly", "--variant", "small", "--collider", "nope",
                  "--contact-node", "0", "--out", str(out)]) == 2
+
+
+def test_nullspace_free_floating_object_matches_lagrange():
+    """No Dirichlet nodes (like the duck): the elastic Hessian is singular, the subspace
+    holds the rigid motion; the shifted-factor preconditioner must still give the KKT answer."""
+    rng = np.random.default_rng(12)
+    mesh = box_tet_mesh([0, 0, 0], [1.0, 1.0, 0.5], (5, 5, 3))
+    sub = _random_subspace(mesh, 10, rng)
+    x_s = sub.deform(sub.rest_state())
+    pose = Pose(np.eye(3), [0.5, 0.5, 0.5 + 0.3 - 0.05])
+    s = SolverSettings(newton_rtol=1e-10)
+    r = NullSpaceSolver(mesh, MAT, sub.basis, None, s).solve(x_s, Sphere(0.3), pose)
+    ref = solve_lagrange(mesh, MAT, sub.basis, None, x_s, Sphere(0.3), pose, s)
+    assert r.converged and ref.converged
+    assert r.constraint_violation <= 1e-8
+    assert np.linalg.norm(r.d - ref.d) / np.linalg.norm(ref.d) <= 1e-6
+    # the subspace carries the load: the net contact force is not balanced by d alone
+    assert r.force[2] < 0

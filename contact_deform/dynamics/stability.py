@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import ContactDeformError
 from ..fem.material import Material
 from ..geometry import Pose, axis_angle_to_matrix
 from .contact import RadialField
@@ -103,20 +104,22 @@ class Harness:
     def __init__(self, scene, fields_mode: str = "auto", config: SimConfig | None = None):
         self.scene = scene
         self.config = config or SimConfig.load(scene=scene.name)
-        fields = load_fields(scene, "default") if fields_mode in ("auto", "shipped") else {}
-        if fields_mode == "auto" and not any(fields.values()):
-            fields, self.field_kind = synthetic_fields(scene), "synthetic"
-        elif fields_mode == "none":
-            fields, self.field_kind = {}, "none"
-        else:
+        fields, self.field_kind = {}, "none"
+        if fields_mode in ("auto", "shipped"):
+            try:
+                fields = load_fields(scene, "default")
+            except ContactDeformError:  # e.g. shipped full-scene models vs a small variant
+                if fields_mode == "shipped":
+                    raise
+                fields = {}
             self.field_kind = "shipped" if any(fields.values()) else "none"
-        if fields_mode == "synthetic":
+        if fields_mode == "synthetic" or (fields_mode == "auto" and self.field_kind == "none"):
             fields, self.field_kind = synthetic_fields(scene), "synthetic"
         self.fields = fields
         self.train_max = {}
         for n, f in fields.items():
-            m = getattr(f, "max_displacement", None) or (getattr(f, "meta", None) or {}).get(
-                "max_displacement") if f is not None else None
+            m = None if f is None else (getattr(f, "max_displacement", None)
+                                        or (getattr(f, "meta", None) or {}).get("max_displacement"))
             self.train_max[n] = float(m) if m else None
         a, xy = _APPROACH.get(scene.name, ((0.0, 0.0, -1.0), None))
         self.approach = np.asarray(a, float)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import sys
 
 import rclpy
+from rclpy._rclpy_pybind11 import RCLError
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
@@ -123,8 +124,9 @@ class ContactDeformNode(Node):
             self.recorder.write(topic, data, now)
 
     def _publish(self, topic: str, data: bytes, now: int) -> None:
-        self.pubs[topic].publish(data)
         self._record(topic, data, now)
+        if self.context.ok():  # a signal may shut the context down mid-callback
+            self.pubs[topic].publish(data)
 
     # ---- callbacks ---------------------------------------------------------------------------
     def _on_pose(self, name: str, topic: str, data: bytes) -> None:
@@ -206,6 +208,9 @@ def main(argv: list[str] | None = None) -> int:
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RCLError:
+        if rclpy.ok():
+            raise  # a real failure; otherwise a signal shut the context down mid-callback
     except ContactDeformError as e:
         print(f"contact_deform_node: {type(e).__name__}: {e}", file=sys.stderr)
         rc = 1
