@@ -21,7 +21,7 @@ contact_deform_node:
     contact_marker_rate: 30.0
     diagnostics_rate: 1.0
     record_path: ""                 # MCAP bag directory; "" = no recording
-    record_marker: true
+    record_marker: false            # the Marker is large (72 bytes per face per frame)
     record_compression: none
     record_queue: 2048
     torch_device: cpu

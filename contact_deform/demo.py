@@ -34,7 +34,7 @@ def run(out: Path, duration: float, scene: str, collider: str, variant: str, mod
 
     cfg = NodeConfig.from_yaml("node.yaml", scene=scene, variant=variant, models=models,
                                colliders=[collider], record_path=str(out), mesh_rate=mesh_rate,
-                               marker_rate=marker_rate, diagnostics_rate=2.0)
+                               marker_rate=marker_rate, record_marker=True, diagnostics_rate=2.0)
     notes = []
     t_build = time.perf_counter()
     try:

@@ -300,3 +300,18 @@ def test_reduced_fast_terms_match_fem_law():
     psi, P = red._psi_P(F, True)
     psi0, P0, _ = red.model.law.terms(F, hessian=False)
     assert np.allclose(psi, psi0, rtol=1e-12, atol=1e-9) and np.allclose(P, P0.reshape(-1, 9), rtol=1e-12, atol=1e-9)
+
+
+def test_non_finite_inputs_are_rejected_and_state_kept():
+    from contact_deform.errors import ConfigError
+
+    sc = box_scene()
+    sim = Simulator(sc, None, cfg())
+    good = Pose(np.eye(3), [0.0, 0.0, 0.075])
+    sim.set_collider_pose("ball", good)
+    with pytest.raises(ConfigError, match="finite"):
+        sim.set_collider_pose("ball", Pose(np.eye(3), [np.nan, 0.0, 0.0]))
+    with pytest.raises(ConfigError, match="unknown collider"):
+        sim.set_collider_pose("nope", good)
+    r = sim.step()
+    assert r.ok and r.contacts["ball"].active and np.all(np.isfinite(r.vertices))

@@ -361,3 +361,15 @@ def test_nullspace_free_floating_object_matches_lagrange():
     assert np.linalg.norm(r.d - ref.d) / np.linalg.norm(ref.d) <= 1e-6
     # the subspace carries the load: the net contact force is not balanced by d alone
     assert r.force[2] < 0
+
+
+def test_element_stiffness_assembles_to_hessian(small):
+    mesh, em = small
+    rng = np.random.default_rng(13)
+    x = mesh.nodes + 0.05 * rng.standard_normal(mesh.nodes.shape)
+    Ke = em.element_stiffness(x, project=False)
+    N = 3 * mesh.n_nodes
+    rows = np.repeat(em.dofs, 12, axis=1).ravel()
+    cols = np.tile(em.dofs, (1, 12)).ravel()
+    H = sp.coo_matrix((Ke.ravel(), (rows, cols)), shape=(N, N)).toarray()
+    np.testing.assert_allclose(H, em.hessian(x, project=False).toarray(), atol=1e-9 * np.abs(H).max())

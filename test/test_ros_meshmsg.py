@@ -160,3 +160,12 @@ def test_reader_rejects_truncated_and_foreign_buffers():
         meshmsg.read_pointcloud_xyz(b[:40])
     with pytest.raises(CdrError, match="encapsulation"):
         CdrReader(b"\x01\x00\x00\x00" + b[4:])
+
+
+def test_read_marker_array_poses():
+    specs = [dict(sec=1, nsec=2, frame_id="world", ns=f"collider/{n}", id=i,
+                  type=meshmsg.TRIANGLE_LIST, pose=(0.1 * i, 0.2, 0.3, 0.0, 0.0, 0.6, 0.8),
+                  points=np.zeros((3 * i + 1, 3)), text="t" * i)
+             for i, n in enumerate(["cube", "sphere", "x"])]
+    poses = meshmsg.read_marker_array_poses(meshmsg.marker_array(specs))
+    assert poses == {s["ns"]: s["pose"] for s in specs}

@@ -8,7 +8,7 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.qos import (DurabilityPolicy, QoSProfile, ReliabilityPolicy,  # noqa: E402
+from rclpy.qos import (QoSProfile, ReliabilityPolicy,  # noqa: E402
                        qos_check_compatible, QoSCompatibility)
 from geometry_msgs.msg import PoseStamped  # noqa: E402
 from sensor_msgs.msg import JointState, PointCloud2  # noqa: E402

@@ -95,3 +95,26 @@ def test_demo_smallest_run(tmp_path):
     r = subprocess.run([sys.executable, "-m", "contact_deform.demo", "--out",
                         str(tmp_path / "foreign")], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and (tmp_path / "foreign" / "keep.txt").exists()
+
+
+def test_bad_model_files_are_clear_errors_at_start(tmp_path):
+    from contact_deform.errors import CheckpointError
+    from contact_deform.ros.core import build_simulator
+    missing = tmp_path / "missing.pt"
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(b"PK\x03\x04 not a whole checkpoint")
+    for path in (missing, truncated):
+        cfg = NodeConfig(scene="jelly", variant="small", colliders=["sphere"],
+                         model_files=[f"sphere={path}"])
+        with pytest.raises(CheckpointError, match=str(path.name)):
+            build_simulator(cfg)
+    # no learned field for a configured collider: an error unless explicitly allowed
+    from contact_deform.paths import models_dir
+    if not (models_dir() / "jelly_sphere.pt").exists():
+        with pytest.raises(CheckpointError, match="allow_subspace_only"):
+            build_simulator(NodeConfig(scene="jelly", variant="small", colliders=["sphere"]))
+    logs = []
+    sim = build_simulator(NodeConfig(scene="jelly", variant="small", colliders=["sphere"],
+                                     model_files=[f"sphere={truncated}"], allow_subspace_only=True),
+                          log=lambda level, msg: logs.append((level, msg)))
+    assert sim.fields["sphere"] is None and any("truncated.pt" in m for _, m in logs)

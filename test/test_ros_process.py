@@ -1,5 +1,4 @@
 """contact-deform-process: offline, no DDS, deterministic (same input bag -> same bytes)."""
-import numpy as np
 import pytest
 
 from contact_deform.ros import bag, meshmsg

@@ -48,8 +48,21 @@ def test_signal_closes_the_recording(tmp_path, sig):
     assert info["/contact_deform/sphere/pose"]["qos"][0]["reliability"] == "best_effort"
 
 
+def _flushed_points(f, tmp_path, k) -> int:
+    """Points messages recoverable from a snapshot of the file as it is now."""
+    snap = tmp_path / f"snap{k}.mcap"
+    snap.write_bytes(f.read_bytes())
+    bag.recover(snap, tmp_path / f"snap{k}")
+    return sum(m.topic == "/contact_deform/mesh/points" for m in bag.read_messages(tmp_path / f"snap{k}"))
+
+
 def test_sigkill_leaves_a_recoverable_file(tmp_path):
     proc, out, f = _start(tmp_path, "killed")
+    t_end, k, before = time.monotonic() + 60, 0, 0
+    while before == 0 and time.monotonic() < t_end:  # wait for a flush that holds outputs
+        k += 1
+        before = _flushed_points(f, tmp_path, k)
+    assert before > 0
     proc.kill()
     proc.communicate(timeout=30)
     assert not (out / "metadata.yaml").exists()
@@ -60,4 +73,4 @@ def test_sigkill_leaves_a_recoverable_file(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "recovered" in r.stdout
     msgs = list(bag.read_messages(tmp_path / "recovered"))
-    assert sum(m.topic == "/contact_deform/mesh/points" for m in msgs) >= 1
+    assert sum(m.topic == "/contact_deform/mesh/points" for m in msgs) >= before

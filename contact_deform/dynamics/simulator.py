@@ -27,13 +27,14 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
 
-from ..errors import ConfigError, SceneError
+from ..errors import ConfigError
 from ..geometry import Pose, axis_angle_to_matrix, matrix_to_axis_angle
 from .contact import ColliderStage, ContactInfo, PointBasis, RadialField, SurfaceContact
+from .fields import load_fields
 from .reduced import ReducedElastic
 from .settings import SimConfig
 
-__all__ = ["Simulator", "SimConfig", "StepResult", "ContactInfo", "RadialField"]
+__all__ = ["Simulator", "SimConfig", "StepResult", "ContactInfo", "RadialField", "load_fields"]
 
 
 @dataclass
@@ -195,14 +196,24 @@ class Simulator:
         return q
 
     def set_collider_pose(self, name: str, pose: Pose) -> None:
+        """The pose the collider reaches at the end of the next step (world frame); the
+        substeps interpolate from the previous one. ConfigError for an unknown name or a
+        non-finite pose (the last good pose is kept)."""
         if name not in self.poses:
             raise ConfigError(f"unknown collider {name!r}; expected one of {self.collider_names}")
+        if not (np.all(np.isfinite(pose.R)) and np.all(np.isfinite(pose.t))):
+            raise ConfigError(f"collider {name!r}: expected a finite pose, got R={pose.R.tolist()}, "
+                              f"t={pose.t.tolist()}")
         self.poses[name] = pose
 
     def set_joint_targets(self, targets: dict[str, float]) -> list[str]:
-        """Set named joint angles [rad]; returns the names that are not joints (ignored)."""
+        """Set named joint angles [rad]; returns the names that are not joints (ignored).
+        Joints not named keep their last target. ConfigError for a non-finite value."""
         index = {n: i for i, n in enumerate(self.joint_names)}
         unknown = [n for n in targets if n not in index]
+        bad = {n: v for n, v in targets.items() if n in index and not np.isfinite(v)}
+        if bad:
+            raise ConfigError(f"joint targets must be finite, got {bad}")
         for n, v in targets.items():
             if n in index:
                 self.angles[index[n]] = float(v)
@@ -458,33 +469,3 @@ class Simulator:
 
     def elastic_energy(self) -> float:
         return self.elastic.energy(self.q)
-
-
-def load_fields(scene, models) -> dict:
-    """collider name -> field runtime (or None) for ``models``: None, "default" (shipped files
-    contact_deform/models/<scene>_<collider>.pt where present), or a dict name -> path | runtime."""
-    if models is None:
-        return {n: None for n in scene.colliders}
-    from ..paths import models_dir
-
-    if models == "default":
-        models = {n: models_dir() / f"{scene.name}_{n}.pt" for n in scene.colliders}
-        models = {n: p for n, p in models.items() if p.exists()}
-    if not isinstance(models, dict):
-        raise ConfigError(f"models must be None, 'default' or a dict, found {type(models).__name__}")
-    out = {n: None for n in scene.colliders}
-    for n, m in models.items():
-        if n not in scene.colliders:
-            raise SceneError(f"model for unknown collider {n!r}; scene {scene.name!r} has "
-                             f"{sorted(scene.colliders)}")
-        if m is None or hasattr(m, "evaluate"):
-            out[n] = m
-            continue
-        from ..field.checkpoint import load_field  # refuses another scene's checkpoint
-
-        rt = load_field(m, scene=scene)
-        trained_for = getattr(rt, "collider_name", None)
-        if trained_for not in (None, n):
-            raise SceneError(f"{m}: trained for collider {trained_for!r}, asked for {n!r}")
-        out[n] = rt
-    return out

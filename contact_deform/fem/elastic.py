@@ -257,6 +257,12 @@ class ElasticModel:
         K = K.transpose(0, 1, 2, 4, 3).reshape(k, 12, 12)
         return K * self.wvol[:, None, None]
 
+    def element_stiffness(self, x: np.ndarray, project=True) -> np.ndarray:
+        """(k, 12, 12) weighted element Hessians on ``self.dofs`` (for reduced / cubature
+        assembly: sum_e B_e^T K_e B_e)."""
+        _, _, dPdF = self.law.terms(self.deformation_gradients(x), project=project)
+        return self._element_stiffness(dPdF)
+
     def hessian(self, x: np.ndarray, project: bool = True) -> sp.csr_matrix:
         """(3n, 3n) csr d^2E/dx^2; ``project`` clamps each element Hessian to PSD."""
         return self.matrix(self.energy_gradient_hessian(x, project)[2])

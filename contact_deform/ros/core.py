@@ -3,13 +3,12 @@
 The ROS node (node.py) and the offline processor (process.py) both drive this class:
 ``on_pose(name, cdr, now_ns)`` / ``on_joint_state(cdr, now_ns)`` validate and store the
 latest input; ``step(now_ns)`` applies it, advances the Simulator one fixed dt and returns
-the (topic, CDR bytes) outputs due this step. Simulation time is steady: the k-th step is
-stamped t0 + k dt, t0 the clock at the first step. Nothing non-finite is ever returned: a
-step whose vertices are not finite (or not ok) republishes the last good mesh.
+the (topic, CDR bytes) outputs due this step. Simulation time is steady: the state after k
+steps is stamped t0 + k dt, t0 the clock at the first step. Nothing non-finite is ever
+returned: a step whose vertices are not finite (or not ok) republishes the last good mesh.
 """
 from __future__ import annotations
 
-import time
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
@@ -40,7 +39,7 @@ TELEPORT_STEPS = 5  # a jump beyond this many steps at max_collider_speed is a t
 # The node's QoS (node.py) as rosbag2 stores them in offered_qos_profiles.
 QOS_RECORD = {"reliable": qos_dict("reliable", "volatile", 5),
               "latched": qos_dict("reliable", "transient_local", 1),
-              "sensor": qos_dict("best_effort", "volatile", 5)}
+              "sensor": qos_dict("best_effort", "volatile", 1)}
 LogFn = Callable[[str, str], None]  # (level 'info'|'warn'|'error', message)
 
 
@@ -56,6 +55,8 @@ class _ColliderInput:
 
 @dataclass
 class Stats:
+    """Running figures for diagnostics and the demo."""
+
     steps: int = 0
     step_ms: deque = field(default_factory=lambda: deque(maxlen=2000))  # recent step times
     max_displacement: float = 0.0   # largest |u| seen [m]

@@ -222,3 +222,28 @@ def read_marker_points(data: bytes) -> tuple[tuple[int, int, str], np.ndarray]:
     r.i32(), r.u32(), r.u8()
     n = r.u32()
     return hdr, r.array(3 * n, "<f8", 8).reshape(n, 3)
+
+
+def read_marker_array_poses(data: bytes) -> dict[str, tuple]:
+    """ns -> pose (7,) (xyz, quaternion xyzw) of every marker in a MarkerArray CDR.
+
+    Used to see which collider pose a published step used (latency measurement).
+    """
+    r = CdrReader(data)
+    out = {}
+    for _ in range(r.u32()):
+        r.header()
+        ns = r.string()
+        r.i32(), r.i32(), r.i32()
+        out[ns] = r.f64s(7)
+        r.f64s(3), r.f32s(4)
+        r.i32(), r.u32(), r.u8()
+        r.array(3 * r.u32(), "<f8", 8)       # points
+        r.array(4 * r.u32(), "<f4", 4)       # colors
+        r.string()                           # texture_resource
+        r.header(), r.string(), r.array(r.u32(), "u1", 1)  # texture
+        r.array(2 * r.u32(), "<f4", 4)       # uv_coordinates
+        r.string(), r.string(), r.string()   # text, mesh_resource, mesh_file.filename
+        r.array(r.u32(), "u1", 1)            # mesh_file.data
+        r.u8()                               # mesh_use_embedded_materials
+    return out

@@ -3,16 +3,19 @@
     ros2 run contact_deform contact_deform_node --ros-args --params-file config/node.yaml
 
 Topics (QoS):
-- in  <collider pose topic> geometry_msgs/PoseStamped: sensor data (best effort, keep last 5,
-  volatile); best-effort and reliable publishers both connect. Raw CDR, parsed in inputs.py.
-- in  joint_states_topic sensor_msgs/JointState (skeleton scenes): sensor data QoS.
+- in  <collider pose topic> geometry_msgs/PoseStamped: best effort, keep last 1, volatile;
+  best-effort and reliable publishers both connect. Raw CDR, parsed in inputs.py.
+- in  joint_states_topic sensor_msgs/JointState (skeleton scenes): the same QoS.
 - out <ns>/mesh/points  sensor_msgs/PointCloud2 (x y z float32): reliable, keep last 5.
 - out <ns>/mesh/marker  visualization_msgs/Marker TRIANGLE_LIST: reliable, keep last 5.
 - out <ns>/mesh/topology shape_msgs/Mesh, once: reliable, transient local, depth 1.
 - out <ns>/contacts     visualization_msgs/MarkerArray (colliders, contact points, force).
 - out /diagnostics      diagnostic_msgs/DiagnosticArray.
-Mesh outputs are published as pre-serialised CDR bytes (meshmsg.py). The simulation runs on
-a wall-clock timer at sim_rate with a fixed dt; stamps are simulation time (core.py).
+Mesh outputs are published as pre-serialised CDR bytes (meshmsg.py). The simulation clock:
+step k is due at t0 + k dt (fixed dt); a timer at twice sim_rate runs due steps and a fresh
+pose may run the next one input_lead dt early; stamps are simulation time (core.py). Too far
+behind the clock (max_lag), the clock skips ahead by whole steps (counted). docs/ros.md has
+the parameter table and how to open the recordings.
 """
 from __future__ import annotations
 
@@ -22,8 +25,7 @@ import rclpy
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
-                       qos_profile_sensor_data)
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ..errors import ContactDeformError
 from .core import QOS_RECORD, NodeCore, build_simulator
@@ -35,7 +37,11 @@ RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=5,
 LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                      reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
-SENSOR = qos_profile_sensor_data  # best effort, keep last 5, volatile
+# Inputs: best effort (so best-effort and reliable publishers both connect), volatile, and
+# keep last 1: the executor takes queued samples oldest first, so a deeper queue would make
+# a busy node simulate with poses several periods old. Only the newest pose matters.
+SENSOR = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                    reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
 
 
 def _msg_class(type_name: str):

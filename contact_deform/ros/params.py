@@ -40,7 +40,7 @@ class NodeConfig:
     contact_marker_rate: float = 30.0   # MarkerArray colliders + contacts
     diagnostics_rate: float = 1.0       # DiagnosticArray on /diagnostics
     record_path: str = ""               # MCAP bag directory ("" = no recording)
-    record_marker: bool = True          # also record the (large) Marker stream
+    record_marker: bool = False         # also record the Marker stream (large: 72 B per face)
     record_compression: str = "none"    # none | lz4 | zstd
     record_queue: int = 2048            # recorder queue bound (messages; overflow is counted)
     torch_device: str = "cpu"
