@@ -10,7 +10,7 @@ contact_deform_node:
     allow_subspace_only: false
     sim_config: ""                  # "" = config/sim.yaml
     sim_rate: 90.0
-    input_lead: 0.5                 # a fresh pose runs the next step up to 0.5 dt early
+    input_lead: 1.0                 # a fresh pose runs the next step up to 1 dt early
     max_lag: 0.25                   # [s] behind the clock by more: skip ahead (counted)
     frame_id: world
     colliders: ["cube"]             # "name" (topic /contact_deform/<name>/pose) or "name=topic"

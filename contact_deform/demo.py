@@ -34,7 +34,8 @@ def run(out: Path, duration: float, scene: str, collider: str, variant: str, mod
 
     cfg = NodeConfig.from_yaml("node.yaml", scene=scene, variant=variant, models=models,
                                colliders=[collider], record_path=str(out), mesh_rate=mesh_rate,
-                               marker_rate=marker_rate, record_marker=True, diagnostics_rate=2.0)
+                               marker_rate=marker_rate, record_marker=True, diagnostics_rate=2.0,
+                               max_lag=3600.0)  # a slow machine: run slower, never skip
     notes = []
     t_build = time.perf_counter()
     try:
@@ -210,7 +211,11 @@ def main(argv: list[str] | None = None) -> int:
     for m in read_messages(out):
         counts[m.topic] = counts.get(m.topic, 0) + 1
     size = sum(p.stat().st_size for p in out.glob("*.mcap"))
+    from .ros.core import INPUT_COUNTERS
     c = s["counters"]
+    flagged = {k: v for k, v in c.items() if k in INPUT_COUNTERS}
+    sim_counts = {k: v for k, v in c.items() if k not in INPUT_COUNTERS
+                  and k not in ("poses", "joint_states")}
     lines = [
         f"contact_deform demo: scene {s['scene']}/{s['variant']} ({s['vertices']} surface vertices), "
         f"collider {s['collider']}",
@@ -218,14 +223,14 @@ def main(argv: list[str] | None = None) -> int:
         f"  simulated      {s['sim_time_s']:.2f} s in {s['steps']} steps of {1e3 / s['sim_rate']:.2f} ms "
         f"(build {s['build_s']:.1f} s)",
         f"  rate achieved  {s['rate_hz']:.1f} Hz of {s['sim_rate']:g} Hz target "
-        f"({s['wall_s']:.1f} s wall)",
+        f"({s['wall_s']:.1f} s wall)" + (f"; simulation events {sim_counts}" if sim_counts else ""),
         f"  step time      median {s['step_ms_median']:.2f} ms, p99 {s['step_ms_p99']:.2f} ms, "
         f"max {s['step_ms_max']:.2f} ms",
         f"  contact        deepest penetration {s['max_penetration_m'] * 1e3:.2f} mm; largest learned "
         f"displacement |u| {s['max_displacement_m'] * 1e3:.2f} mm; largest vertex displacement "
         f"at the contact {s.get('contact_vertex_displacement_m', 0.0) * 1e3:.2f} mm",
         f"  inputs         {c.get('poses', 0)} poses, {c.get('joint_states', 0)} joint states accepted; "
-        f"rejected/flagged: {({k: v for k, v in c.items() if k not in ('poses', 'joint_states')}) or 'none'}",
+        f"rejected/flagged: {flagged or 'none'}",
         f"  recorded       {sum(counts.values())} messages, {size / 1e6:.1f} MB -> {out}/ "
         f"(dropped {s['recorder'].get('record_dropped', '0')})",
         *[f"                 {n:6d}  {t}" for t, n in sorted(counts.items())],

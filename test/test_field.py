@@ -241,3 +241,22 @@ def test_sample_files_round_trip_and_resume(tmp_path):
     (tmp_path / "meta.json").write_text(json.dumps({"format": 2}))
     with pytest.raises(DataError, match="format"):
         SampleSet(tmp_path)
+
+
+def test_normalisation_is_isotropic_contact_scaled_and_pooled_per_block():
+    """z: centre 0 (collider origin), scale = |r|^2-weighted rms |z| / sqrt(3); rel: per-entry
+    means, one scale for the 9 A entries and one for the 3 t entries (features.py)."""
+    rng = np.random.default_rng(3)
+    z = rng.normal(size=(200, 3)) * [0.1, 0.2, 0.05] + 0.3
+    r = np.zeros((200, 3))
+    r[:5] = rng.normal(size=(5, 3)) * 1e-3
+    rel = rng.normal(size=(7, 4, 12)) * np.r_[np.full(9, 1e-6), np.full(3, 0.1)]
+    nrm = Normalisation.fit(z, rel, r)
+    w = (r ** 2).sum(1)
+    ref = np.sqrt((w * (z ** 2).sum(1)).sum() / w.sum() / 3)
+    np.testing.assert_allclose(nrm.z_mean, 0.0)
+    np.testing.assert_allclose(nrm.z_std, ref, rtol=1e-12)
+    c = rel - rel.mean(0)
+    np.testing.assert_allclose(nrm.rel_mean, rel.mean(0))
+    np.testing.assert_allclose(nrm.rel_std[:, :9], np.sqrt(np.mean(c[..., :9] ** 2)), rtol=1e-12)
+    np.testing.assert_allclose(nrm.rel_std[:, 9:], np.sqrt(np.mean(c[..., 9:] ** 2)), rtol=1e-12)

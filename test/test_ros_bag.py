@@ -112,22 +112,25 @@ def test_layout_metadata_and_schema(sample_bag):
 
 def test_read_back_mcap_ros2(sample_bag):
     path, V, F = sample_bag
-    from mcap_ros2.reader import read_ros2_messages
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
     seen = {}
-    for m in read_ros2_messages(str(path / "run_0.mcap")):
-        i = seen.get(m.channel.topic, 0)
-        seen[m.channel.topic] = i + 1
-        if m.channel.topic == "/pose":
-            _check_pose(m.ros_msg, i)
-        elif m.channel.topic == "/joint_states":
-            assert list(m.ros_msg.name) == ["a", "bb", "ccc"]
-            assert list(m.ros_msg.position) == [0.1 * i, 0.2, -0.3]
-        elif m.channel.topic == "/marker":
-            P = np.array([[p.x, p.y, p.z] for p in m.ros_msg.points])
+    with open(path / "run_0.mcap", "rb") as fh:
+        decoded = list(make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages())
+    for _, channel, _, msg in decoded:
+        i = seen.get(channel.topic, 0)
+        seen[channel.topic] = i + 1
+        if channel.topic == "/pose":
+            _check_pose(msg, i)
+        elif channel.topic == "/joint_states":
+            assert list(msg.name) == ["a", "bb", "ccc"]
+            assert list(msg.position) == [0.1 * i, 0.2, -0.3]
+        elif channel.topic == "/marker":
+            P = np.array([[p.x, p.y, p.z] for p in msg.points])
             np.testing.assert_array_equal(P, (V + i)[F.ravel()])
-            assert m.ros_msg.type == 11 and m.ros_msg.header.stamp.sec == 100 + i
+            assert msg.type == 11 and msg.header.stamp.sec == 100 + i
         else:
-            xyz = np.frombuffer(bytes(m.ros_msg.data), "<f4").reshape(-1, 3)
+            xyz = np.frombuffer(bytes(msg.data), "<f4").reshape(-1, 3)
             np.testing.assert_array_equal(xyz, (V + i).astype(np.float32))
     assert seen == {"/pose": N, "/joint_states": N, "/marker": N, "/points": N}
 

@@ -191,3 +191,14 @@ def test_qos_compatibility_and_latched_topology(hand_sim):
         assert h.wait(lambda: h.node.core.counters.get("wrong_frame", 0) == 1)
     finally:
         h.close()
+
+
+def test_unwritable_record_path_disables_recording_not_the_node(hand_sim, tmp_path):
+    (tmp_path / "file").write_text("x")
+    h = Harness(hand_sim, record_path=str(tmp_path / "file" / "bag"))
+    try:
+        assert h.node.recorder is None
+        assert h.node.core.extra_status["recording"].startswith("failed")
+        assert h.wait(lambda: h.node.core.stats.steps > 3)  # the simulation goes on
+    finally:
+        h.close()

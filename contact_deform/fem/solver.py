@@ -69,6 +69,7 @@ class SolverSettings:
     preconditioner: str = "schur"  # schur | lu | jacobi (null-space PCG)
     hessian: str = "exact"  # exact: CG on the exact Hessian, preconditioned by the PSD-projected
     #                         one (truncated on negative curvature); projected: both projected
+    exact_below: float = np.inf  # use the exact Hessian once the relative residual is below
     projection: str = "clamp"  # element Hessian PSD filter: clamp | abs (elastic.py)
     precond_shift: float = 1e-8  # relative diagonal shift of factored Hessians (rigid modes)
     refactor_cg_iterations: int = 30  # reuse the preconditioner while the last CG took at
@@ -83,6 +84,7 @@ class SolverSettings:
     ls_c1: float = 1e-4  # Armijo constant of the backtracking line search
     ls_shrink: float = 0.5
     ls_max: int = 40
+    ls_expand: int = 6  # step doublings tried after a PSD step met negative curvature
 
 
 @dataclass
@@ -223,6 +225,7 @@ class LinearSolver:
         self.M = None
         self.last_cg = np.inf
         self.factorizations = 0
+        self.negative_curvature = False  # the last solve met negative curvature in A
 
     def _make(self, A_pre):
         """A_pre: the PSD matrix (N_f, N_f), or a callable returning it (built on demand)."""
@@ -246,12 +249,16 @@ class LinearSolver:
         if not reuse:
             A_mat = A_pre() if callable(A_pre) else A_pre
             self.M = self._make(A_mat)
+        if callable(A):  # the projected matrix as the operator
+            A_mat = A_mat if A_mat is not None else A()
+            A = A_pre = A_mat
         x, it, rn, neg = projected_pcg(A, b, self.S, self.M, rtol, atol, s.cg_max_iterations)
         if reuse and it >= s.cg_max_iterations:  # the lagged preconditioner failed: refresh
             A_mat = A_pre() if callable(A_pre) else A_pre
             self.M = self._make(A_mat)
             x, it2, rn, neg = projected_pcg(A, b, self.S, self.M, rtol, atol, s.cg_max_iterations)
             it += it2
+        self.negative_curvature = bool(neg)
         if neg and A_pre is not A:
             A_mat = A_mat if A_mat is not None else (A_pre() if callable(A_pre) else A_pre)
             x, it2, rn, _ = projected_pcg(A_mat, b, self.S, self.M, rtol, atol,
@@ -274,8 +281,10 @@ def _newton(prob: ContactProblem, d: np.ndarray, linear_solve, project, s: Solve
             converged = True
             it -= 1
             break
-        # inexact Newton: the CG tolerance tightens with the residual
-        p, cg_it = linear_solve(A, A_pre, -gp, min(s.cg_rtol, 0.1 * res),
+        # inexact Newton: the CG tolerance tightens with the residual; far from equilibrium
+        # (res > exact_below) the PSD-projected Hessian is the operator too
+        A_use = A if res <= s.exact_below else A_pre
+        p, cg_it = linear_solve(A_use, A_pre, -gp, min(s.cg_rtol, 0.1 * res),
                                 0.1 * s.newton_rtol * f_scale)
         cg_total += cg_it
         slope = float(g @ p)
@@ -290,6 +299,13 @@ def _newton(prob: ContactProblem, d: np.ndarray, linear_solve, project, s: Solve
         else:  # no decrease possible: stalled (round-off in the energy near the optimum)
             converged = res <= 100 * s.newton_rtol
             break
+        if alpha == 1.0 and getattr(linear_solve, "negative_curvature", False):
+            # the PSD step under-shoots where the energy curves down: extrapolate
+            for _ in range(s.ls_expand):
+                E_try = prob.energy(d + 2 * alpha * p)
+                if not E_try < E_new:
+                    break
+                alpha, E_new = 2 * alpha, E_try
         step = alpha * p
         d = d + step
         E, g, A, A_pre, fc, pen, f_scale = prob.evaluate(d)
@@ -435,12 +451,18 @@ class NullSpaceSolver:
         return _result(prob, d, st, t0, self.linear.factorizations - f0, self.S.violation(d))
 
     def solve_sequence(self, x_s: np.ndarray, collider: Collider, poses: Sequence[Pose],
-                       d0=None) -> list[FemResult]:
+                       d0=None, extrapolate: bool = True) -> list[FemResult]:
         """One result per pose (e.g. increasing depths at one contact), each warm-started
-        from the previous solution."""
-        out = []
+        from the previous solution; with ``extrapolate``, from the linear extrapolation of
+        the two previous ones along the pose path (parameterised by the translation)."""
+        out: list[FemResult] = []
         d = d0
-        for p in poses:
+        for k, p in enumerate(poses):
+            if extrapolate and k >= 2 and out[-1].converged and out[-2].converged:
+                s1 = np.linalg.norm(poses[k].t - poses[k - 1].t)
+                s0 = np.linalg.norm(poses[k - 1].t - poses[k - 2].t)
+                if s0 > 0:
+                    d = out[-1].d + (s1 / s0) * (out[-1].d - out[-2].d)
             r = self.solve(x_s, collider, p, d)
             out.append(r)
             d = r.d

@@ -3,7 +3,8 @@
 - z = T_c^-1 x_s = R^T (x_s - t): the deformed point in the collider frame (paper Eq. 2).
 - rel_h = T_c^-1 F_h: each handle frame [A_h | t_h] expressed in the collider frame
   (Eq. 3), flattened to 12 numbers: R^T A_h row-major (9), then R^T (t_h - t) (3).
-- Per-entry normalisation (mean / std over the training set), stored in the checkpoint.
+- Normalisation (stored in the checkpoint): z centred at the collider origin with one
+  contact-size scale; rel per-entry means, scales pooled per block (9 A entries, 3 t).
 """
 from __future__ import annotations
 
@@ -47,12 +48,51 @@ def _std(x: np.ndarray, axis) -> np.ndarray:
     return np.where(s > 1e-9, s, 1.0)
 
 
+def _pooled_std(c: np.ndarray, k: int) -> np.ndarray:
+    """(k,) one rms over all entries of the centred array c, repeated k times."""
+    s = float(np.sqrt(np.mean(c ** 2))) if c.size else 0.0
+    return np.full(k, s if s > 1e-9 else 1.0)
+
+
+def contact_scale(z: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """(3,) isotropic input scale of z [m]: the |r|^2-weighted rms of |z| / sqrt(3).
+
+    z is centred at the collider origin (mean 0: the field's natural centre) and scaled by
+    the size of the region that actually moves, not by the object: the contact bump is a
+    few centimetres wide and, scaled by the object's std, would be a small fraction of the
+    tanh units' range (measured on jelly small, 189 samples at rest, 30 epochs: training
+    relative error 0.78 with per-entry object-scale statistics, 0.71 with these)."""
+    z, r = np.asarray(z, np.float64), np.asarray(r, np.float64)
+    w = np.einsum("ij,ij->i", r, r)
+    if not w.sum() > 0:
+        return _pooled_std(z, 3)
+    s = float(np.sqrt((w * np.einsum("ij,ij->i", z, z)).sum() / w.sum() / 3.0))
+    return np.full(3, s if s > 1e-9 else 1.0)
+
+
+def _block_std(rel: np.ndarray) -> np.ndarray:
+    """(H, 12) scales for relative frames rel (S, H, 12): ONE rms for the 9 rotation /
+    stretch entries and one for the 3 translation entries, pooled over handles and entries.
+
+    Per-entry scaling divides entries that barely vary over the (few) training samples by
+    a tiny std; they become O(1) inputs the network uses as a sample identifier, and a
+    held-out configuration puts them many "std" away (measured on jelly small, 2 training
+    configurations: held-out relative error 1.55 per-entry, 1.33 pooled, 1.17 with the
+    contact-size z scale as well). A pooled scale keeps relative sizes physical and the map
+    isotropic (a rotation of the collider rotates the inputs without stretching them)."""
+    c = rel - rel.mean(axis=0)
+    H = rel.shape[1]
+    return np.concatenate([np.broadcast_to(_pooled_std(c[..., :9], 1), (H, 9)),
+                           np.broadcast_to(_pooled_std(c[..., 9:], 1), (H, 3))], axis=1)
+
+
 @dataclass
 class Normalisation:
-    """Per-entry input / output scaling (saved in the checkpoint).
+    """Input / output scaling (saved in the checkpoint; see ``fit``).
 
-    z_mean, z_std:     (3,) collider-frame point statistics [m]
-    rel_mean, rel_std: (H, 12) relative-frame statistics, per handle and entry
+    z_mean, z_std:     (3,) collider-frame point centre (0) and isotropic contact scale [m]
+    rel_mean, rel_std: (H, 12) relative-frame means per handle and entry; scales pooled
+                       per block (one for all A entries, one for all t entries)
     r_std:             (3,) output scale [m]; the output mean is fixed at 0 so that the
                        field's "no contact displacement" is the network's zero
     """
@@ -68,7 +108,8 @@ class Normalisation:
         """From training points z (P, 3), per-sample relative frames rel (S, H, 12), targets r (P, 3)."""
         r_rms = np.sqrt(np.mean(np.asarray(r, np.float64) ** 2, axis=0))
         r_rms = np.where(r_rms > 1e-12, r_rms, max(float(r_rms.max()), 1e-6))
-        return cls(z.mean(axis=0), _std(z, 0), rel.mean(axis=0), _std(rel, 0), r_rms)
+        rel = np.asarray(rel, np.float64)
+        return cls(np.zeros(3), contact_scale(z, r), rel.mean(axis=0), _block_std(rel), r_rms)
 
     def to_dict(self) -> dict:
         return {k: np.asarray(getattr(self, k), np.float64).tolist() for k in

@@ -88,6 +88,9 @@ def validate_pose(p: PoseInput, frame_id: str, quat_tolerance: float) -> tuple[n
     if not (np.all(np.isfinite(p.position)) and np.all(np.isfinite(p.quat))):
         raise InputRejected("non_finite", f"pose has non-finite values: position "
                             f"{p.position.tolist()}, orientation {p.quat.tolist()}")
+    if np.max(np.abs(p.quat)) > 1e3:  # far from unit; also keeps the norm from overflowing
+        raise InputRejected("bad_quaternion", f"orientation {p.quat.tolist()} is not a unit "
+                            f"quaternion")
     n = float(np.linalg.norm(p.quat))
     if abs(n - 1.0) > quat_tolerance:
         raise InputRejected("bad_quaternion", f"orientation norm {n:.6g}, expected 1 "

@@ -61,6 +61,7 @@ class ContactDeformNode(Node):
         log = self._log
         self.core = NodeCore(sim if sim is not None else build_simulator(cfg, log), cfg, log)
         self.done = False
+        self._record_error_logged = False
         self.recorder: Recorder | None = None
         if cfg.record_path:
             try:
@@ -74,16 +75,18 @@ class ContactDeformNode(Node):
             self.pubs[topic] = self.create_publisher(
                 _msg_class(type_name), topic, LATCHED if kind == "latched" else RELIABLE)
             self._record_topic(topic, type_name, kind)
-        self.subs = []
+        self.subs = []  # (subscription, accept(data) without stepping)
         for name, ci in self.core.colliders.items():
-            self.subs.append(self.create_subscription(
+            accept = (lambda data, n=name, t=ci.topic: self._accept_pose(n, t, data))
+            self.subs.append((self.create_subscription(
                 _msg_class("geometry_msgs/msg/PoseStamped"), ci.topic,
-                lambda data, n=name, t=ci.topic: self._on_pose(n, t, data), SENSOR, raw=True))
+                lambda data, a=accept: self._on_pose(a, data), SENSOR, raw=True), accept))
             self._record_topic(ci.topic, "geometry_msgs/msg/PoseStamped", "sensor")
         if self.core.joint_names:
             t = cfg.joint_states_topic
-            self.subs.append(self.create_subscription(
-                _msg_class("sensor_msgs/msg/JointState"), t, self._on_joints, SENSOR, raw=True))
+            self.subs.append((self.create_subscription(
+                _msg_class("sensor_msgs/msg/JointState"), t, self._accept_joints, SENSOR,
+                raw=True), self._accept_joints))
             self._record_topic(t, "sensor_msgs/msg/JointState", "sensor")
         self._publish(cfg.topic("mesh/topology"), self.core.topology(), self._now())
         # The clock: step k is due at t0 + (k + 1) dt. A timer at twice the sim rate runs due
@@ -135,16 +138,31 @@ class ContactDeformNode(Node):
             self.pubs[topic].publish(data)
 
     # ---- callbacks ---------------------------------------------------------------------------
-    def _on_pose(self, name: str, topic: str, data: bytes) -> None:
+    def _accept_pose(self, name: str, topic: str, data: bytes) -> bool:
         now = self._now()
         self._record(topic, data, now)
-        if self.core.on_pose(name, data, now) and self._lead_ns:
-            self._step_if_due(now, self._lead_ns)
+        return self.core.on_pose(name, data, now)
 
-    def _on_joints(self, data: bytes) -> None:
+    def _on_pose(self, accept, data: bytes) -> None:
+        if accept(data) and self._lead_ns:
+            self._step_if_due(self._now(), self._lead_ns)
+
+    def _accept_joints(self, data: bytes) -> bool:
         now = self._now()
         self._record(self.cfg.joint_states_topic, data, now)
-        self.core.on_joint_state(data, now)
+        return self.core.on_joint_state(data, now)
+
+    def _take_pending(self) -> None:
+        """Take the newest waiting sample of every input now, so that a step triggered by
+        one collider's pose also uses the others' (published together, arriving apart)."""
+        for sub, accept in self.subs:
+            try:
+                with sub.handle:
+                    got = sub.handle.take_message(sub.msg_type, sub.raw)
+            except Exception:  # noqa: BLE001 - destroyed or shut down: nothing to take
+                continue
+            if got is not None:
+                accept(got[0])
 
     def _tick(self) -> None:
         self._step_if_due(self._now(), 0)
@@ -167,11 +185,11 @@ class ContactDeformNode(Node):
                 return
         if self.recorder is not None:
             core.extra_status.update(self.recorder.status())
+        self._take_pending()
         for topic, data in core.step(now):
             self._publish(topic, data, now)
-        if self.recorder is not None and self.recorder.error and \
-                "recording_error_logged" not in self.core.extra_status:
-            self.core.extra_status["recording_error_logged"] = "1"
+        if self.recorder is not None and self.recorder.error and not self._record_error_logged:
+            self._record_error_logged = True
             self.get_logger().error(f"recording stopped: {self.recorder.error}; "
                                     "the simulation goes on")
         if self.cfg.max_steps and self.core.stats.steps >= self.cfg.max_steps:

@@ -29,7 +29,7 @@ class NodeConfig:
     allow_subspace_only: bool = False   # start without a field when a model fails to load
     sim_config: str = ""                # sim settings file (default config/sim.yaml)
     sim_rate: float = 90.0              # simulation steps per second (dt = 1 / sim_rate)
-    input_lead: float = 0.5             # a fresh pose runs the next step up to this x dt early
+    input_lead: float = 1.0             # a fresh pose runs the next step up to this x dt early
     max_lag: float = 0.25               # [s] further behind the clock: skip ahead (counted)
     frame_id: str = "world"             # world frame: poses in any other frame are rejected
     colliders: list[str] = field(default_factory=lambda: ["cube"])  # "name" or "name=topic"
