@@ -18,6 +18,9 @@ Fields: shipped checkpoints (contact_deform/models/<scene>_<collider>.pt) where 
 else an *untrained* ContactField of the training config's size (config/train.yaml), saved as
 a checkpoint so the node can load it too; its cost is that of a trained one (same shapes),
 its output is small (r_std = 1 mm) so the dynamics stay benign. bench.json says which.
+
+rclpy is imported only inside ``Publishers`` (lazily; without it mesh output is build only),
+so importing this module never loads ROS.
 """
 from __future__ import annotations
 
