@@ -64,6 +64,11 @@ class GenerateSettings:
     jobs: int = 1  # worker processes (does not change the plan or the results)
     candidates: cfgs.CandidateSettings = field(default_factory=cfgs.CandidateSettings)
     solver: dict[str, Any] = field(default_factory=dict)  # SolverSettings overrides
+    # Learn only what contact adds: a deformed configuration x_s(q) relaxes in the null
+    # space even with no collider (d_free, pose-driven, not local). Each configuration is
+    # solved once without contact; samples store r = R^T (d - d_free) and r_free = R^T d_free.
+    # (Our choice; the paper's Sec. 4.3 text does not separate the two.)
+    subtract_free: bool = True
 
 
 def _merge(base: dict, over: dict) -> dict:
@@ -194,7 +199,7 @@ _STATE: dict[str, Any] = {}
 
 
 def _init_worker(scene_name: str, variant: str, collider_name: str, solver_dict: dict,
-                 out: str) -> None:
+                 out: str, subtract_free: bool = False) -> None:
     """Per process: build the scene and the solver once."""
     from .fem.solver import NullSpaceSolver, SolverSettings
     from .scenes import build_scene
@@ -202,6 +207,7 @@ def _init_worker(scene_name: str, variant: str, collider_name: str, solver_dict:
     scene = build_scene(scene_name, variant)
     settings = from_dict(SolverSettings, dict(solver_dict), "generate.solver")
     _STATE.update(scene=scene, collider=scene.colliders[collider_name], out=Path(out),
+                  subtract_free=bool(subtract_free), free={},
                   solver=NullSpaceSolver(scene.mesh, scene.material, scene.subspace.basis,
                                          scene.fixed_nodes, settings))
 
@@ -214,6 +220,23 @@ def _fresh_preconditioner(solver) -> None:
         lin.reset()
     elif lin is not None and hasattr(lin, "M"):
         lin.M, lin.last_cg = None, np.inf
+
+
+def _free_relaxation(config_index: int, xs: np.ndarray) -> np.ndarray:
+    """(n, 3) null-space relaxation of x_s with no collider in reach (cached per configuration)."""
+    from .geometry import Pose
+
+    cache = _STATE["free"]
+    if config_index not in cache:
+        scene, collider, solver = _STATE["scene"], _STATE["collider"], _STATE["solver"]
+        span = float(np.ptp(xs, axis=0).max())
+        far = Pose(np.eye(3), xs.mean(axis=0) + np.array([0.0, 0.0, 100.0 * span + 10.0]))
+        res = solver.solve(xs, collider, far)
+        if not (np.all(np.isfinite(res.d)) and res.converged):
+            raise RuntimeError(f"no-contact relaxation of configuration {config_index} did not "
+                               f"converge (residual {res.residual:.3g})")
+        cache[config_index] = res.d
+    return cache[config_index]
 
 
 def _solve_task(job: dict, report=None) -> list[dict]:
@@ -230,6 +253,19 @@ def _solve_task(job: dict, report=None) -> list[dict]:
     d = None if job["d0"] is None else np.asarray(job["d0"])
     recs: list[dict] = []
     emit = recs.append if report is None else (lambda rec: report([rec]))
+    d_free = np.zeros_like(xs)
+    if _STATE.get("subtract_free"):
+        _fresh_preconditioner(solver)
+        try:
+            d_free = _free_relaxation(int(job["config_index"]), xs)
+        except Exception as e:  # noqa: BLE001 - every sample of the task is recorded failed
+            for m in job["pending"]:
+                emit({"index": job["samples"][m], "task": job["task"],
+                      "depth": job["depths"][m], "status": "failed",
+                      "reason": f"{type(e).__name__}: {e}"})
+            return recs
+        _fresh_preconditioner(solver)
+        d = d_free if d is None else d + d_free  # stored warm starts are contact-only
     for m in range(job["m0"], job["m_end"]):
         idx = job["samples"][m]
         pose = Pose(R, job["translations"][m])
@@ -253,7 +289,8 @@ def _solve_task(job: dict, report=None) -> list[dict]:
                          rotation_index=job["rotation_index"],
                          location_index=job["location_index"],
                          task=job["task"], candidate_index=job["candidate_index"],
-                         r=res.d @ R,  # r_i = R^T d_i (collider frame)
+                         r=(res.d - d_free) @ R,  # r_i = R^T (d_i - d_free,i), collider frame
+                         r_free=(d_free @ R).astype(np.float32),
                          converged=bool(res.converged), iterations=int(res.iterations),
                          residual=float(res.residual), seconds=float(res.seconds),
                          force=res.force, max_penetration=float(res.max_penetration),
@@ -416,7 +453,8 @@ def _generate(scene, collider_name, out, settings, limit, retry_failed, progress
                                                                if k not in ("index", "reason")})
         bar.update(len(recs))
 
-    init = (scene.name, scene.variant, collider_name, dict(settings.solver), str(out))
+    init = (scene.name, scene.variant, collider_name, dict(settings.solver), str(out),
+            settings.subtract_free)
     try:
         if settings.jobs <= 1 or len(jobs) <= 1:
             _init_worker(*init)

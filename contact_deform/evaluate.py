@@ -295,7 +295,10 @@ def fem_inprocess(inp: Inputs, k: int) -> dict | None:
         t0 = time.perf_counter()
         res = solver.solve(scene.subspace.deform(s["q"]), col, pose)
         ms.append((time.perf_counter() - t0) * 1e3)
-        gt = np.asarray(s["r"], np.float64) @ pose.R.T
+        r = np.asarray(s["r"], np.float64)
+        if "r_free" in s:  # samples store the contact part; the solve gives both
+            r = r + np.asarray(s["r_free"], np.float64)
+        gt = r @ pose.R.T
         dev.append(float(np.abs(res.d - gt).max() / max(np.abs(gt).max(), 1e-300)))
     return {"ms_per_eval_cold": float(np.median(ms)), "samples": len(ms),
             "max_relative_deviation_from_stored": float(max(dev))}

@@ -128,6 +128,8 @@ def test_failed_solves_are_recorded_skipped_and_retried(tmp_path, monkeypatch):
     calls = {"n": 0}
 
     def flaky(self, x_s, collider, pose, d0=None):
+        if np.linalg.norm(pose.t - x_s.mean(axis=0)) > 1.0:  # the no-contact relaxation
+            return real(self, x_s, collider, pose, d0)
         calls["n"] += 1
         if calls["n"] == 2:
             raise fem_solver.SolverError("injected failure")
@@ -244,3 +246,30 @@ def test_a_held_out_plan_continues_the_furthest_point_sequences():
     assert np.allclose(both["rotations"], train["rotations"] + test["rotations"])
     assert not set(test["contact_nodes"]) & set(train["contact_nodes"])
     assert test["tasks"][0]["candidate_index"] == test["configuration_candidate_indices"][0]
+
+
+def test_targets_hold_only_what_contact_adds(full_run):
+    """r + r_free is the full null-space solve; r_free is the no-contact relaxation of x_s(q)."""
+    from contact_deform.fem.solver import NullSpaceSolver, SolverSettings
+    from contact_deform.config import from_dict
+    from contact_deform.geometry import Pose
+
+    out, _ = full_run
+    s = SampleSet(out)
+    scene = build_scene("jelly", "small")
+    solver = NullSpaceSolver(scene.mesh, scene.material, scene.subspace.basis, scene.fixed_nodes,
+                             from_dict(SolverSettings, dict(s.meta["solver"])))
+    deformed = [z for z in s if np.abs(z["r_free"]).max() > 0]
+    assert deformed, "expected at least one configuration away from the rest state"
+    z = deformed[-1]
+    xs = scene.subspace.deform(z["q"])
+    col = scene.colliders[COLLIDER]
+    full = solver.solve(xs, col, Pose(z["R"], z["t"]))
+    free = solver.solve(xs, col, Pose(np.eye(3), xs.mean(0) + [0, 0, 20.0]))
+    R = z["R"]
+    scale = np.abs(full.d).max()
+    assert np.abs((z["r"] + z["r_free"]).astype(np.float64) @ R.T - full.d).max() <= 1e-3 * scale
+    assert np.abs(z["r_free"].astype(np.float64) @ R.T - free.d).max() <= 1e-3 * scale
+    rest = [z for z in s if np.allclose(z["q"], scene.subspace.rest_state())]
+    for z in rest:  # the rest state is in equilibrium: nothing to subtract
+        assert np.abs(z["r_free"]).max() <= 1e-9
