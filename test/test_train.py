@@ -219,3 +219,14 @@ def test_cli_trains_from_a_sample_directory_and_records_the_command(tmp_path, mo
     scene.digest = lambda: "beef"  # the scene changed since the samples were made
     assert main(["--data", str(data), "--out", str(tmp_path / "x.pt"), "--no-progress"]) == 2
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_drop_outliers_keeps_samples_within_the_ratio():
+    from contact_deform.field.train import drop_outliers
+
+    samples = [{"r": np.full((4, 3), a), "depth": 0.01} for a in (0.005, 0.02, 0.05)]
+    assert len(drop_outliers(samples, 0.0)) == 3
+    kept = drop_outliers(samples, 3.0)
+    assert [float(s["r"].max()) for s in kept] == [0.005, 0.02]
+    with pytest.raises(ValueError):
+        drop_outliers(samples, 0.1)

@@ -42,6 +42,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="train on the first N object configurations only")
     p.add_argument("--device", help="cpu, cuda or auto (default: config, auto)")
     p.add_argument("--seed", type=int)
+    p.add_argument("--outlier-ratio", type=float,
+                   help="leave out samples whose max |r| exceeds this x their depth (0: none)")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
 
@@ -74,7 +76,8 @@ def main(argv=None) -> int:
         tcfg = from_dict(TrainConfig, raw.get("train", {}), "train.yaml:train")
         ocfg = from_dict(ObjectSpaceConfig, raw.get("object_space", {}), "train.yaml:object_space")
         over = {k: v for k, v in (("epochs", args.epochs), ("device", args.device),
-                                  ("seed", args.seed)) if v is not None}
+                                  ("seed", args.seed), ("outlier_ratio", args.outlier_ratio))
+                if v is not None}
         if args.no_progress:
             over["progress"] = False
         tcfg = dataclasses.replace(tcfg, **over)

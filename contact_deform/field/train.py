@@ -38,6 +38,10 @@ class TrainConfig:
     patience: int = 30  # epochs without validation improvement before stopping
     max_steps_per_epoch: int = 100  # 0: full passes; caps the CPU cost on large sets
     min_steps_per_epoch: int = 20  # small data sets: several passes per "epoch"
+    # Samples whose largest |r| exceeds outlier_ratio x their depth are left out: there the
+    # press deflects a whole part (a finger bends in the null space), which is global
+    # deformation, not the local contact detail the field models. 0 keeps every sample.
+    outlier_ratio: float = 0.0
     seed: int = 0
     device: str = "auto"  # auto: cuda if available, else cpu
     progress: bool = True
@@ -218,6 +222,20 @@ class TrainResult:
     metrics: dict = field(default_factory=dict)  # best epoch, final val terms, seconds, ...
 
 
+def drop_outliers(samples, ratio: float, log=None):
+    """The samples whose max |r| <= ratio x depth (all of them when ratio <= 0)."""
+    if ratio <= 0:
+        return samples
+    kept = [s for s in samples
+            if float(np.abs(s["r"]).max()) <= ratio * max(float(s["depth"]), 1e-12)]
+    if not kept:
+        raise ValueError(f"outlier_ratio {ratio} leaves no sample of {len(samples)}")
+    if log is not None:
+        log(f"left out {len(samples) - len(kept)} of {len(samples)} samples whose max |r| "
+            f"exceeds {ratio} x depth")
+    return kept
+
+
 def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainConfig,
                 log=None) -> TrainResult:
     """Train a contact field on ``samples`` (a SampleSet or any sequence of sample dicts)."""
@@ -225,6 +243,7 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
     rng = np.random.default_rng(cfg.seed)
     t0 = time.perf_counter()
     dev = resolve_device(cfg.device)
+    samples = drop_outliers(samples, cfg.outlier_ratio, log)
     if field_config.n_handles != subspace.n_handles:
         field_config = dataclasses.replace(field_config, n_handles=subspace.n_handles)
     data = build_data(samples, mesh, subspace, cfg)
