@@ -222,13 +222,16 @@ def _fresh_preconditioner(solver) -> None:
         lin.M, lin.last_cg = None, np.inf
 
 
-def _free_relaxation(config_index: int, xs: np.ndarray) -> np.ndarray:
+def _free_relaxation(config_index: int, q: np.ndarray, xs: np.ndarray) -> np.ndarray:
     """(n, 3) null-space relaxation of x_s with no collider in reach (cached per configuration)."""
     from .geometry import Pose
 
     cache = _STATE["free"]
+    scene = _STATE["scene"]
+    if np.allclose(q, scene.subspace.rest_state(), rtol=0.0, atol=1e-12):
+        return np.zeros_like(xs)  # the rest state is in equilibrium (no force to relax)
     if config_index not in cache:
-        scene, collider, solver = _STATE["scene"], _STATE["collider"], _STATE["solver"]
+        collider, solver = _STATE["collider"], _STATE["solver"]
         span = float(np.ptp(xs, axis=0).max())
         far = Pose(np.eye(3), xs.mean(axis=0) + np.array([0.0, 0.0, 100.0 * span + 10.0]))
         res = solver.solve(xs, collider, far)
@@ -257,7 +260,7 @@ def _solve_task(job: dict, report=None) -> list[dict]:
     if _STATE.get("subtract_free"):
         _fresh_preconditioner(solver)
         try:
-            d_free = _free_relaxation(int(job["config_index"]), xs)
+            d_free = _free_relaxation(int(job["config_index"]), q, xs)
         except Exception as e:  # noqa: BLE001 - every sample of the task is recorded failed
             for m in job["pending"]:
                 emit({"index": job["samples"][m], "task": job["task"],
