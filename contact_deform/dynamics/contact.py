@@ -207,12 +207,22 @@ class SurfaceContact:
         self.n_field_points = 0
         self.xs0 = xs0
         if linearised:
-            self.x0, self.J0, _ = self._field_at(xs0, True)
+            # two passes: r at every live point (no Jacobian), then dr/dz only at the points
+            # near a collider surface -- the only ones in the contact energy. The others keep
+            # the constant displacement u(xs0) (J0 = I there; their motion within one
+            # substep times dr/dz is far below the output tolerance).
+            self.x0, _, _ = self._field_at(xs0, False)
             keep = np.zeros(len(active), bool)
             for st in stages:
                 phi, _ = st.collider.sdf_world(st.pose, self.x0[st.cand])
                 keep[st.cand[phi < near]] = True
             self.near = np.flatnonzero(keep)
+            self.J0 = np.broadcast_to(np.eye(3), (len(active), 3, 3)).copy()
+            if any(st.field is not None for st in stages) and len(self.near):
+                nf = self.n_field_points
+                xn, Jn, _ = self._field_at(xs0, True, rows=self.near)
+                self.n_field_points = nf
+                self.J0[self.near] = Jn
         else:
             self.near = np.arange(len(active))
         self.basis = point_basis.take(active[self.near])  # energy / gradient rows
@@ -227,29 +237,41 @@ class SurfaceContact:
         self.umax = 0.0
 
     # ---- the displaced points ----------------------------------------------------------
-    def _field_at(self, xs: np.ndarray, grad: bool):
+    def _field_at(self, xs: np.ndarray, grad: bool, rows: np.ndarray | None = None):
         """x (|A|, 3) = xs + sum_c u_c, J (|A|, 3, 3) dx/dxs (None unless grad), max |u|,
-        for xs (|A|, 3) at the active points (exact field evaluations)."""
+        for xs (|A|, 3) at the active points (exact field evaluations). ``rows``: only
+        these positions of A (sorted; x and J then have len(rows) rows; xs stays (|A|, 3))."""
+        if rows is not None:
+            pos = -np.ones(len(xs), np.int64)
+            pos[rows] = np.arange(len(rows))
+            xs = xs[rows]
         x = xs.copy()
         J = np.broadcast_to(np.eye(3), (len(xs), 3, 3)).copy() if grad else None
         nf = 0
         for st in self.stages:
             if st.field is None:
                 continue
+            cand, W = st.cand, st.W
+            if rows is not None:
+                pc = pos[cand]
+                sel = pc >= 0
+                cand, W = pc[sel], W[sel]
             R, t = st.pose.R, st.pose.t
-            zc = (xs[st.cand] - t) @ R  # (p, 3) collider frame
+            zc = (xs[cand] - t) @ R  # (p, 3) collider frame
             dist = np.sqrt(np.einsum("ij,ij->i", zc, zc))
             s, ds = taper(dist, st.reach, self.taper_width)  # reach about the collider origin
             live = s > 0
             if not live.any():
                 continue
-            # every candidate is evaluated (its weight rows were sliced once per substep);
-            # outside the reach the taper is exactly zero
-            r, drdz = st.field.evaluate(zc, st.W, grad=grad)
+            # only the live points are evaluated: outside the reach the taper is exactly zero
+            if not live.all():
+                zc, dist, s, ds, cand, W = zc[live], dist[live], s[live], ds[live], cand[live], W[live]
+            r, drdz = st.field.evaluate(zc, W, grad=grad)
             nf += len(zc)
-            r = np.asarray(r[live], np.float64)
-            drdz = np.asarray(drdz[live], np.float64) if grad else None
-            idx = st.cand[live]
+            r = np.asarray(r, np.float64)
+            drdz = np.asarray(drdz, np.float64) if grad else None
+            live = slice(None)
+            idx = cand
             rn = np.linalg.norm(r, axis=1)
             over = rn > st.limit
             if over.any():  # clamp implausible outputs (stability), exact Jacobian of the clamp

@@ -118,8 +118,14 @@ class Simulator:
         surf = scene.surface
         Ek = sp.kron(sp.csr_matrix(surf.embed), sp.eye(3), format="csr")
         self.B_surf = (Ek @ B).tocsr()  # (3k, d)
+        # the same map factored, x_s = E (B q + o): ~5x fewer nonzeros than B_surf (a render
+        # point's row couples every dof of its tet's four nodes)
+        self._embed = sp.csr_matrix(surf.embed)  # (k, n)
+        self._B_nodes = sp.csr_matrix(B)  # (3n, d)
+        self._o_nodes = np.asarray(sub.offset, float)  # (3n,)
         self.o_surf = Ek @ sub.offset  # (3k,)
         self.W_surf = sp.csr_matrix(scene.render_weights())  # (k, H) Eq. 4 weights
+        self._W_cast = {}  # dtype -> W_surf in that dtype (the field runtime's)
         self.point_basis = PointBasis.from_csr(self.B_surf, self.o_surf)
         self._col_max = np.asarray(abs(self.B_surf).max(axis=0).todense()).ravel()  # (d,)
         k = surf.n_vertices
@@ -182,7 +188,7 @@ class Simulator:
         self.poses = {n: far for n in self.collider_names}
         self._prev_poses = dict(self.poses)
         self._prev_target = self.q_target.copy()
-        self.vertices = (self.B_surf @ self.q + self.o_surf).reshape(-1, 3)  # (k, 3) last output
+        self.vertices = self.surface(self.q)  # (k, 3) last output
         self._He = None
 
     def _target(self, angles: np.ndarray) -> np.ndarray:
@@ -277,7 +283,7 @@ class Simulator:
                 return None
             self.v = (q_new - self.q) / h
             self.q = q_new
-        xs = (self.B_surf @ self.q + self.o_surf).reshape(-1, 3)
+        xs = self.surface(self.q)
         umax, nf = 0.0, 0
         contacts = {n: ContactInfo() for n in self.collider_names}
         if contact is not None:
@@ -310,7 +316,7 @@ class Simulator:
             lo, hi = self.vertices.min(axis=0) - grow, self.vertices.max(axis=0) + grow
             if not any(self._may_reach(n, poses[n], lo, hi, use_fields) for n in self.collider_names):
                 return None
-        xs = (self.B_surf @ q_pred + self.o_surf).reshape(-1, 3)
+        xs = self.surface(q_pred)
         lo, hi = xs.min(axis=0), xs.max(axis=0)
         frames = None
         stages, cands = [], []
@@ -322,8 +328,18 @@ class Simulator:
                 gap = np.maximum(np.maximum(lo - pose.t, pose.t - hi), 0.0)
                 if gap @ gap > bound * bound:  # the bounding sphere cannot reach the object's box
                     continue
+                # exact culling: the points the field can displace (|z| < reach: the taper
+                # is zero beyond) and, of the rest, those within reach_margin of the
+                # collider surface (the only ones the contact terms can see this substep)
                 dd = xs - pose.t
-                idx = np.flatnonzero(np.einsum("ij,ij->i", dd, dd) < bound * bound)
+                r2 = np.einsum("ij,ij->i", dd, dd)
+                rn = col.radius + cfg.reach_margin  # phi < margin implies |z| < rn
+                live = r2 < reach * reach if fld is not None else np.zeros(len(xs), bool)
+                pre = np.flatnonzero(~live & (r2 < rn * rn))
+                if len(pre):
+                    phi, _ = col.sdf_world(pose, xs[pre])
+                    live[pre[phi < cfg.reach_margin]] = True
+                idx = np.flatnonzero(live)
                 if len(idx) == 0:
                     continue
             else:  # reference mode: every collider, every point, no taper
@@ -340,12 +356,24 @@ class Simulator:
         active = cands[0] if len(cands) == 1 else np.unique(np.concatenate(cands))
         for st in stages:
             if st.field is not None:
-                st.W = self.W_surf[st.cand]
+                st.W = self._weights_for(st.field)[st.cand]
             st.cand = np.searchsorted(active, st.cand)
         return SurfaceContact(self.point_basis, active, xs[active], self.areas[active], stages,
                               cfg.contact_stiffness, cfg.taper_width,
                               linearised=cfg.field_linearised,
                               hessian_rows=cfg.contact_hessian_rows, near=cfg.reach_margin)
+
+    def _weights_for(self, fld) -> sp.csr_matrix:
+        """(k, H) csr render weights in the field runtime's dtype (cast once, cached)."""
+        dt = np.dtype(getattr(fld, "dtype", np.float64))
+        W = self._W_cast.get(dt)
+        if W is None:
+            W = self._W_cast[dt] = self.W_surf.astype(dt)
+        return W
+
+    def surface(self, q: np.ndarray) -> np.ndarray:
+        """(k, 3) render surface x_s = E (B q + o) at state q, world [m]."""
+        return self._embed @ (self._B_nodes @ q + self._o_nodes).reshape(-1, 3)
 
     def point_basis_motion(self, q: np.ndarray) -> float:
         """A bound on how far any render point moves from the current state to q [m]:
