@@ -17,15 +17,20 @@ Gauss-Newton Hessian is exact in z:
 The field's handle features (the relative frames, Eq. 3) are prepared once per substep from
 the state at its start and held during the Newton iterations (lagged), so the energy the
 Newton solve minimises is a fixed function of q and its gradient is exact.
+
+Cost (issue 6): the field runs only on points inside its reach (|z| < reach; the taper is
+zero beyond), the contact terms only on points within ``near`` of a collider surface, dr/dz
+only on those; the linearised map is composed with the basis once per substep, and each
+energy call evaluates only the rows that can penetrate (SDF 1-Lipschitz bound).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.sparse as sp
 
 from ..geometry import Pose
+from .basis import PointBasis  # noqa: F401 - re-exported (simulator, reduced)
 
 
 def taper(phi: np.ndarray, reach: float, width: float) -> tuple[np.ndarray, np.ndarray]:
@@ -68,68 +73,8 @@ class ColliderStage:
     limit: float  # largest |r| allowed [m] (np.inf: none)
     cand: np.ndarray
     W: object = None  # (p, H) csr weight rows of the candidates (fields only)
-
-
-class PointBasis:
-    """The subspace basis at points in a padded per-point layout (no scipy in the step).
-
-    cols: (k, L) int64 dofs touching each point (padded with n_dof, value 0)
-    vals: (k, 3, L) float64 dx_i/dq on those dofs; off: (k, 3) constant part
-    x_i = vals_i @ q[cols_i] + off_i
-    """
-
-    def __init__(self, cols: np.ndarray, vals: np.ndarray, off: np.ndarray, n_dof: int):
-        self.cols, self.vals, self.off, self.n_dof = cols, vals, off, n_dof
-
-    @classmethod
-    def from_csr(cls, B: sp.csr_matrix, offset: np.ndarray, block: int = 3) -> "PointBasis":
-        """From a (block k, d) csr basis (rows x0 y0 z0 x1 ..., or 9 rows of vec F per
-        element with block=9) and its (block k,) offset."""
-        C = sp.coo_matrix(B)
-        k, d = B.shape[0] // block, B.shape[1]
-        pt, a = C.row // block, C.row % block
-        key, inv = np.unique(pt.astype(np.int64) * d + C.col, return_inverse=True)
-        kp = key // d
-        start = np.searchsorted(kp, np.arange(k))
-        slot = np.arange(len(key)) - start[kp]
-        L = int(slot.max()) + 1 if len(slot) else 1
-        cols = np.full((k, L), d, np.int64)
-        cols[kp, slot] = key % d
-        vals = np.zeros((k, block, L))
-        np.add.at(vals, (pt, a, slot[inv.ravel()]), C.data)
-        return cls(cols, vals, np.asarray(offset, float).reshape(k, block), d)
-
-    def take(self, idx: np.ndarray) -> "PointBasis":
-        return PointBasis(self.cols[idx], self.vals[idx], self.off[idx], self.n_dof)
-
-    def apply(self, q: np.ndarray) -> np.ndarray:
-        """(p, block) x = B q + o."""
-        qe = np.append(q, 0.0)
-        return np.einsum("pal,pl->pa", self.vals, qe[self.cols]) + self.off
-
-    def grad(self, v: np.ndarray) -> np.ndarray:
-        """(d,) B^T v for v (p, block)."""
-        w = np.einsum("pal,pa->pl", self.vals, v)
-        return np.bincount(self.cols.ravel(), weights=w.ravel(), minlength=self.n_dof + 1)[:-1]
-
-    def gram(self, rows: np.ndarray, m: np.ndarray) -> np.ndarray:
-        """(d, d) sum_j (B_rj^T m_j)(B_rj^T m_j)^T for rows r (p,) and m (p, block, R):
-        the Gauss-Newton Hessian of rank-R terms, one dense GEMM (syrk) over the p rows."""
-        p, R = len(rows), m.shape[2]
-        if p * R == 0:
-            return np.zeros((self.n_dof, self.n_dof))
-        g = np.einsum("pal,par->prl", self.vals[rows], m).reshape(p * R, -1)  # (pR, L)
-        G = np.zeros((p * R, self.n_dof + 1))
-        G[np.arange(p * R)[:, None], np.repeat(self.cols[rows], R, axis=0)] = g
-        G = G[:, :-1]
-        return G.T @ G
-
-    def dense(self) -> np.ndarray:
-        """(k, block, d) the basis as a dense array (for small k)."""
-        k, b, L = self.vals.shape
-        D = np.zeros((k, b, self.n_dof + 1))
-        D[np.arange(k)[:, None, None], np.arange(b)[None, :, None], self.cols[:, None, :]] = self.vals
-        return D[:, :, :-1]
+    phi: np.ndarray | None = None  # (p,) SDF at the candidates' x_s, where already known
+    fidx: np.ndarray | None = None  # positions into cand the field runs on (None: all); W's rows
 
 
 class RadialField:
@@ -189,13 +134,14 @@ class SurfaceContact:
     x = x0 + J0 (x_s - xs0) afterwards -- one field evaluation per substep, and the Newton
     solve minimises this (consistent) energy. The contact terms then run only on the points
     within ``near`` [m] of a collider surface at xs0 (the others cannot touch within a
-    substep); the rest of A is displaced by ``final``.
+    substep); the rest of A is displaced by ``final``. ``col_max`` (d,): an upper bound of
+    |basis entry| per dof over the render points (a bound on their motion; computed if None).
     """
 
     def __init__(self, point_basis: PointBasis, active: np.ndarray, xs0: np.ndarray,
                  areas: np.ndarray, stages: list[ColliderStage], stiffness: float,
                  taper_width: float, linearised: bool = False, hessian_rows: int = 0,
-                 near: float = 0.01):
+                 near: float = 0.01, col_max: np.ndarray | None = None):
         self.active = active
         self.stages = stages
         self.taper_width = taper_width
@@ -213,9 +159,14 @@ class SurfaceContact:
             # substep times dr/dz is far below the output tolerance).
             self.x0, _, _ = self._field_at(xs0, False)
             keep = np.zeros(len(active), bool)
+            phis = []  # per stage: phi (p,) at x0 of its candidates
             for st in stages:
-                phi, _ = st.collider.sdf_world(st.pose, self.x0[st.cand])
+                if st.phi is not None and st.field is None:  # x0 = x_s there: known already
+                    phi = st.phi
+                else:
+                    phi, _ = st.collider.sdf_world(st.pose, self.x0[st.cand])
                 keep[st.cand[phi < near]] = True
+                phis.append(phi)
             self.near = np.flatnonzero(keep)
             self.J0 = np.broadcast_to(np.eye(3), (len(active), 3, 3)).copy()
             if any(st.field is not None for st in stages) and len(self.near):
@@ -226,13 +177,41 @@ class SurfaceContact:
         else:
             self.near = np.arange(len(active))
         self.basis = point_basis.take(active[self.near])  # energy / gradient rows
+        self._fast = None
+        if linearised:
+            # x = xs0 + du0 + J0 (xs - xs0) on the near rows is affine in q: compose it with
+            # the basis once, x = JB q[cols] + c (one einsum per energy call). Valid while
+            # no |u| can exceed the clamp: |u| <= |du0| + |J0 - I|_F |xs - xs0| <= limit.
+            nr = self.near
+            J0n, xs0n = self.J0[nr], xs0[nr]
+            du0 = self.x0[nr] - xs0n
+            if any(st.field is not None for st in stages):
+                JB = np.einsum("pij,pjl->pil", J0n, self.basis.vals)
+                c = np.einsum("pij,pj->pi", J0n, self.basis.off) + du0 - \
+                    np.einsum("pij,pj->pi", J0n - np.eye(3), xs0n)
+                a = float(np.sqrt(np.einsum("ij,ij->i", du0, du0).max(initial=0.0)))
+                b = float(np.sqrt(((J0n - np.eye(3)) ** 2).sum(axis=(1, 2)).max(initial=0.0)))
+            else:  # subspace only: x = x_s
+                JB, c, a, b = self.basis.vals, self.basis.off, 0.0, 0.0
+            self._fast = [JB, c, a, b, col_max]
+        self.q0 = None  # the state at xs0 (set by the caller: enables the composed map)
         pos = -np.ones(len(active), np.int64)
         pos[self.near] = np.arange(len(self.near))
-        self.cand_near = []  # per stage: (positions into near, the same into the stage's cand)
-        for st in stages:
+        self.cand_near = []  # per stage: positions into near of its candidates
+        self.phi0_near = []  # per stage: phi at x0 of those (-inf: unknown)
+        for i, st in enumerate(stages):
             pn = pos[st.cand]
             ok = pn >= 0
             self.cand_near.append(pn[ok])
+            self.phi0_near.append(phis[i][ok] if linearised else np.full(int(ok.sum()), -np.inf))
+        # the near rows' dofs: their union U and each entry's position in U (padding -> |U|)
+        d = self.basis.n_dof
+        used = np.zeros(d + 1, bool)
+        used[self.basis.cols.ravel()] = True
+        U = np.flatnonzero(used[:d])
+        lookup = np.full(d + 1, len(U), np.int64)
+        lookup[U] = np.arange(len(U))
+        self._U, self._loc = U, lookup[self.basis.cols]
         self.x_last = None
         self.umax = 0.0
 
@@ -251,7 +230,7 @@ class SurfaceContact:
         for st in self.stages:
             if st.field is None:
                 continue
-            cand, W = st.cand, st.W
+            cand, W = (st.cand, st.W) if st.fidx is None else (st.cand[st.fidx], st.W)
             if rows is not None:
                 pc = pos[cand]
                 sel = pc >= 0
@@ -285,7 +264,9 @@ class SurfaceContact:
             x[idx] += sl[:, None] * (r @ R.T)  # world; idx unique within one collider
             if grad:
                 # z-derivative, in world: R drdz R^T, plus the taper's: (R r) s' (d|z|/dx_s)^T
-                Jr = R @ drdz @ R.T  # (p, 3, 3)
+                p = len(drdz)  # Jr = R drdz R^T (p, 3, 3) as two GEMMs (stacked 3x3 matmul is slow)
+                A = (drdz.reshape(-1, 3) @ R.T).reshape(p, 3, 3).transpose(1, 0, 2).reshape(3, -1)
+                Jr = (R @ A).reshape(3, p, 3).transpose(1, 0, 2)
                 nw = (zc[live] / np.maximum(dist[live], 1e-12)[:, None]) @ R.T
                 J[idx] += sl[:, None, None] * Jr + (ds[live, None] * (r @ R.T))[:, :, None] * nw[:, None, :]
         self.n_field_points = max(self.n_field_points, nf)
@@ -315,6 +296,19 @@ class SurfaceContact:
     # ---- energy ----------------------------------------------------------------------
     def energy(self, q: np.ndarray, grad: bool = False):
         """E [J]; with grad also g (d,) and the Gauss-Newton Hessian H (d, d)."""
+        fast = self._fast is not None and self.q0 is not None
+        if fast:
+            JB, c, a, b, colmax = self._fast
+            if colmax is None:  # the largest |basis entry| per dof over the near rows
+                colmax = np.zeros(self.basis.n_dof + 1)
+                np.maximum.at(colmax, self.basis.cols.ravel(),
+                              np.abs(self.basis.vals).max(axis=1).ravel())
+                colmax = self._fast[4] = colmax[:-1]
+            mot = np.sqrt(3.0) * float(colmax @ np.abs(q - self.q0))  # >= |xs - xs0| per point
+            if b > 0 and a + b * mot > self.limit:
+                fast = False
+        if fast:
+            return self._energy_fast(q, grad, (1.0 + b) * mot)
         xs = self.basis.apply(q)  # (|near|, 3)
         if self.linearised:
             x, J = self._linear(xs, self.near, grad)
@@ -353,6 +347,65 @@ class SurfaceContact:
         # Gauss-Newton: each penetrating (point, collider) is rank one, k a (J^T n)(J^T n)^T
         m = np.einsum("pji,pj->pi", J[rows], nn) * np.sqrt(kk)[:, None]
         return E, g, self.basis.gram(rows, m[:, :, None])
+
+    def _energy_fast(self, q: np.ndarray, grad: bool, motion: float):
+        """``energy`` on the composed affine map x = JB q + c. Only the rows that can
+        penetrate are evaluated: |x - x0| <= motion and the SDF is 1-Lipschitz, so a row
+        with phi(x0) >= motion has phi(x) >= 0 (no energy, gradient or Hessian)."""
+        JB, c, _, _, _ = self._fast
+        qe = np.append(q, 0.0)
+        cols = self.basis.cols
+        d = self.basis.n_dof
+        E = 0.0
+        hit_rows, hit_n, hit_k, hit_g = [], [], [], []
+        for st, cn, phi0 in zip(self.stages, self.cand_near, self.phi0_near):
+            sub = cn[phi0 < motion]
+            if len(sub) == 0:
+                continue
+            JBs = JB[sub]  # (s, 3, L) gathered once, reused by the gradient and the Hessian
+            cs = cols[sub]
+            x = np.einsum("pal,pl->pa", JBs, qe[cs]) + c[sub]
+            phi, n = st.collider.sdf_world(st.pose, x)
+            hit = phi < 0
+            if not hit.any():
+                continue
+            pen = phi[hit]
+            ka = self.k_a[self.near[sub[hit]]]
+            E += 0.5 * float(ka @ (pen * pen))
+            if grad:
+                hit_rows.append((JBs[hit], cs[hit], sub[hit]))
+                hit_n.append(n[hit])
+                hit_k.append(ka)
+                hit_g.append((ka * pen)[:, None] * n[hit])
+        if not grad:
+            return E
+        g = np.zeros(d)
+        if not hit_rows:
+            return E, g, np.zeros((d, d))
+        if len(hit_rows) == 1:
+            (JBr, cr, rows), nn, kk, gx = hit_rows[0], hit_n[0], hit_k[0], hit_g[0]
+        else:
+            JBr = np.concatenate([h[0] for h in hit_rows])
+            cr = np.concatenate([h[1] for h in hit_rows])
+            rows = np.concatenate([h[2] for h in hit_rows])
+            nn, kk, gx = np.concatenate(hit_n), np.concatenate(hit_k), np.concatenate(hit_g)
+        # g = sum over the hit rows of (J0 B)_i^T g_x,i
+        w = np.einsum("pal,pa->pl", JBr, gx)
+        g = np.bincount(cr.ravel(), weights=w.ravel(), minlength=d + 1)[:-1]
+        if self.hessian_rows and len(rows) > self.hessian_rows:
+            # an inexact Newton matrix: evenly strided rows, rescaled (the gradient stays exact)
+            sel = np.linspace(0, len(rows) - 1, self.hessian_rows).astype(np.int64)
+            kk = kk[sel] * (kk.sum() / kk[sel].sum())
+            rows, nn, JBr = rows[sel], nn[sel], JBr[sel]
+        # Gauss-Newton rows sqrt(k a) n^T (J0 B), one GEMM on the near rows' dofs U only
+        gr = np.einsum("pal,pa->pl", JBr, nn * np.sqrt(kk)[:, None])  # (p, L)
+        U = self._U
+        G = np.zeros((len(rows), len(U) + 1))
+        G[np.arange(len(rows))[:, None], self._loc[rows]] = gr
+        G = G[:, :-1]
+        H = np.zeros((d, d))
+        H[np.ix_(U, U)] = G.T @ G
+        return E, g, H
 
     def report(self, names: list[str]) -> dict[str, ContactInfo]:
         """Per-collider ContactInfo at the state of the last ``final``."""

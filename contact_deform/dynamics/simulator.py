@@ -21,61 +21,20 @@ without the learned fields, then held; the failed output is never returned as ok
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
 
 from ..errors import ConfigError
-from ..geometry import Pose, axis_angle_to_matrix, matrix_to_axis_angle
+from ..geometry import Pose
 from .contact import ColliderStage, ContactInfo, PointBasis, RadialField, SurfaceContact
 from .fields import load_fields
 from .reduced import ReducedElastic
+from .results import StepResult, _interp_pose, _vertex_areas
 from .settings import SimConfig
 
 __all__ = ["Simulator", "SimConfig", "StepResult", "ContactInfo", "RadialField", "load_fields"]
-
-
-@dataclass
-class StepResult:
-    """One frame's output.
-
-    vertices: (k, 3) float64 deformed render surface, world [m] (x_s + u)
-    t: simulation time after the step [s]
-    ok: the vertices are a valid simulation result (finite, plausible)
-    recovered: the frame needed a retry with more substeps
-    fallback: the frame was solved without the learned fields, or held (then ok is False)
-    step_seconds: wall time of step() [s]
-    contacts: collider name -> ContactInfo
-    max_displacement: largest learned contact displacement |u| this frame [m]
-    """
-
-    vertices: np.ndarray
-    t: float
-    ok: bool
-    recovered: bool
-    fallback: bool
-    step_seconds: float
-    contacts: dict[str, ContactInfo]
-    max_displacement: float
-    field_points: int = 0  # points the fields were evaluated at
-    newton_iterations: int = 0
-    cpu_seconds: float = 0.0  # thread CPU time of step() [s] (robust on a shared machine)
-
-
-def _vertex_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
-    """(k,) lumped vertex areas [m^2]: a third of each incident triangle's area."""
-    a = 0.5 * np.linalg.norm(np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]), axis=1)
-    return np.bincount(F.ravel(), weights=np.repeat(a / 3.0, 3), minlength=len(V))
-
-
-def _interp_pose(a: Pose, b: Pose, s: float) -> Pose:
-    """Pose a -> b at fraction s (translation linear, rotation along the geodesic)."""
-    if s >= 1.0:
-        return b
-    w = matrix_to_axis_angle(a.R.T @ b.R)
-    return Pose(a.R @ axis_angle_to_matrix(s * w), (1 - s) * a.t + s * b.t)
 
 
 class Simulator:
@@ -146,6 +105,9 @@ class Simulator:
                           self.bone_dofs)
         self._add_springs(cfg.tether_frequency, ~self.bone_dofs & self.free)
         self.stats = {"steps": 0, "recovered": 0, "fallback": 0, "failed": 0}  # cumulative
+        self._all_free = bool(self.free.all())
+        self._Mh = (None, None)  # (h, M/h^2 + D/h)
+        self._H_base = (None, None, None)  # (h, H_el, M/h^2 + D/h + K_spring + H_el)
         self._He = None  # (d, d) lagged elastic Hessian
         self.last_failure = ""  # why the last rejected attempt was rejected (diagnostics)
         self._n_substeps = 0
@@ -189,6 +151,7 @@ class Simulator:
         self._prev_poses = dict(self.poses)
         self._prev_target = self.q_target.copy()
         self.vertices = self.surface(self.q)  # (k, 3) last output
+        self._out_q, self._out_u = self.q.copy(), 0.0  # its state and largest |u| [m]
         self._He = None
 
     def _target(self, angles: np.ndarray) -> np.ndarray:
@@ -255,6 +218,7 @@ class Simulator:
         else:
             verts, contacts, umax, nf, nit = res
             self.vertices = verts
+            self._out_q, self._out_u = self.q.copy(), float(umax)
             ok = True
         self.stats["recovered"] += int(recovered and not fallback)
         self.stats["fallback"] += int(fallback or res is None)
@@ -290,15 +254,22 @@ class Simulator:
             xs[contact.active] = contact.final(xs[contact.active])
             umax, nf = contact.umax, contact.n_field_points
             contacts = contact.report(self.collider_names)
-        # plausibility (Sec. 4 "stability is part of the method")
-        if not (np.all(np.isfinite(xs)) and np.all(np.isfinite(self.v))):
+        # plausibility (Sec. 4 "stability is part of the method"); x_s is finite where q is
+        # (and moderate); the displaced points are checked directly
+        finite = np.all(np.isfinite(self.v)) and np.all(np.isfinite(self.q)) and \
+            float(np.abs(self.q).max(initial=0.0)) < 1e100
+        if finite and contact is not None:
+            finite = bool(np.all(np.isfinite(xs[contact.active])))
+        if not finite:
             self.last_failure = "non-finite output"
             return None
         allowed = cfg.max_vertex_step
         if self.bone_dofs.any():  # motion toward the commanded pose is not implausible
             goal = np.where(self.bone_dofs, self._start_q - self.q_target, 0.0)
             allowed += float(np.abs(self._probe.apply(goal) - self._probe.off).max())
-        moved = float(np.max(np.abs(xs - self.vertices)))
+        # a cheap bound first: |B (q - q_out)|_inf + both frames' largest |u|
+        bound = self.point_basis_motion_from(self._out_q, self.q) + self._out_u + umax
+        moved = float(np.max(np.abs(xs - self.vertices))) if bound > allowed else 0.0
         if moved > allowed:
             self.last_failure = f"a vertex moved {moved:.4g} m in one frame (limit {allowed:.4g} m)"
             return None
@@ -313,11 +284,14 @@ class Simulator:
         cfg = self.config
         if cfg.culling:  # a cheap first test on last frame's box, grown by this step's motion
             grow = cfg.reach_margin + float(np.abs(self.point_basis_motion(q_pred)))
-            lo, hi = self.vertices.min(axis=0) - grow, self.vertices.max(axis=0) + grow
+            # the tet nodes' box holds the embedded surface's (barycentric combinations)
+            lo, hi = self._node_box(self.q)
+            grow += self._out_u
+            lo, hi = lo - grow, hi + grow
             if not any(self._may_reach(n, poses[n], lo, hi, use_fields) for n in self.collider_names):
                 return None
         xs = self.surface(q_pred)
-        lo, hi = xs.min(axis=0), xs.max(axis=0)
+        lo, hi = self._node_box(q_pred)  # holds the surface's box (cheaper than its min/max)
         frames = None
         stages, cands = [], []
         for name in self.collider_names:
@@ -335,33 +309,47 @@ class Simulator:
                 r2 = np.einsum("ij,ij->i", dd, dd)
                 rn = col.radius + cfg.reach_margin  # phi < margin implies |z| < rn
                 live = r2 < reach * reach if fld is not None else np.zeros(len(xs), bool)
+                n_live = int(np.count_nonzero(live))
                 pre = np.flatnonzero(~live & (r2 < rn * rn))
+                phi_pre = None
                 if len(pre):
-                    phi, _ = col.sdf_world(pose, xs[pre])
-                    live[pre[phi < cfg.reach_margin]] = True
+                    phi_pre, _ = col.sdf_world(pose, xs[pre])
+                sph = live.copy() if len(pre) and fld is not None else live
+                if len(pre):
+                    live[pre[phi_pre < cfg.reach_margin]] = True
                 idx = np.flatnonzero(live)
                 if len(idx) == 0:
                     continue
+                # the field runs on the points inside its reach only (positions into idx)
+                fidx = None if fld is None or n_live == len(idx) else \
+                    np.flatnonzero(sph[idx])
             else:  # reference mode: every collider, every point, no taper
                 reach = np.inf
                 idx = np.arange(len(xs))
+                fidx = None
             if fld is not None:
                 if frames is None:
                     frames = self.subspace.frames(self.q)
                 fld.prepare(frames, pose.R, pose.t)
-            stages.append(ColliderStage(name, col, pose, fld, reach, self._limit(fld), idx))
+            st = ColliderStage(name, col, pose, fld, reach, self._limit(fld), idx)
+            st.fidx = fidx
+            if fld is None and cfg.culling and phi_pre is not None:
+                st.phi = phi_pre[phi_pre < cfg.reach_margin]  # at x_s = x0 of every candidate
+            stages.append(st)
             cands.append(idx)
         if not stages:
             return None
         active = cands[0] if len(cands) == 1 else np.unique(np.concatenate(cands))
         for st in stages:
             if st.field is not None:
-                st.W = self._weights_for(st.field)[st.cand]
+                st.W = self._weights_for(st.field)[st.cand if st.fidx is None else
+                                                   st.cand[st.fidx]]
             st.cand = np.searchsorted(active, st.cand)
         return SurfaceContact(self.point_basis, active, xs[active], self.areas[active], stages,
                               cfg.contact_stiffness, cfg.taper_width,
                               linearised=cfg.field_linearised,
-                              hessian_rows=cfg.contact_hessian_rows, near=cfg.reach_margin)
+                              hessian_rows=cfg.contact_hessian_rows, near=cfg.reach_margin,
+                              col_max=self._col_max)
 
     def _weights_for(self, fld) -> sp.csr_matrix:
         """(k, H) csr render weights in the field runtime's dtype (cast once, cached)."""
@@ -373,7 +361,22 @@ class Simulator:
 
     def surface(self, q: np.ndarray) -> np.ndarray:
         """(k, 3) render surface x_s = E (B q + o) at state q, world [m]."""
-        return self._embed @ (self._B_nodes @ q + self._o_nodes).reshape(-1, 3)
+        nodes = (self._B_nodes @ q + self._o_nodes).reshape(-1, 3)
+        self._nodes_cache = (q.copy(), nodes)
+        return self._embed @ nodes
+
+    def _node_box(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(lo (3,), hi (3,)) bounding box of the tet nodes at q (cached from ``surface``)."""
+        c = getattr(self, "_nodes_cache", None)
+        if c is not None and np.array_equal(c[0], q):
+            nodes = c[1]
+        else:
+            nodes = (self._B_nodes @ q + self._o_nodes).reshape(-1, 3)
+        return nodes.min(axis=0), nodes.max(axis=0)
+
+    def point_basis_motion_from(self, qa: np.ndarray, qb: np.ndarray) -> float:
+        """A bound on max_i |x_s,i(qb) - x_s,i(qa)|_inf over render points [m]."""
+        return float(self._col_max @ np.abs(qb - qa))
 
     def point_basis_motion(self, q: np.ndarray) -> float:
         """A bound on how far any render point moves from the current state to q [m]:
@@ -413,8 +416,13 @@ class Simulator:
         q = q_pred.copy()
         q[pres] = q_t[pres]  # anchors (q_t = rest there) and kinematic bones
         contact = self._contact_stage(q, poses, use_fields)
-        Mh = self.M / (h * h) + self.D / h
+        if contact is not None:
+            contact.q0 = q.copy()  # the state of its xs0 (the composed linear map)
+        if self._Mh[0] != h:
+            self._Mh = (h, self.M / (h * h) + self.D / h)
+        Mh = self._Mh[1]
         free = self.free
+        all_free = self._all_free
 
         def total(q, grad):
             dq = q - q_pred
@@ -430,7 +438,10 @@ class Simulator:
                 else:
                     Ee, ge = self.elastic.energy_gradient(q)
                 g = self.M @ dq / (h * h) + self.D @ dn / h - self.f_g + self.K_spring @ ds + ge
-                H = Mh + self.K_spring + self._He
+                hb = self._H_base  # (M/h^2 + D/h + K_spring) + H_el, while both hold
+                if hb[0] != h or hb[1] is not self._He:  # holds H_el itself: no id reuse
+                    hb = self._H_base = (h, self._He, Mh + self.K_spring + self._He)
+                H = hb[2].copy()
             else:
                 Ee = self.elastic.energy(q)
             E += Ee
@@ -453,8 +464,8 @@ class Simulator:
             E, g, H = total(q, True)
             if not np.isfinite(E):
                 return None, contact, it
-            gf = g[free]
-            Hf = H[np.ix_(free, free)]
+            gf = g if all_free else g[free]
+            Hf = H if all_free else H[np.ix_(free, free)]
             try:
                 c = scipy.linalg.cho_factor(Hf, check_finite=False)
                 dx = -scipy.linalg.cho_solve(c, gf, check_finite=False)
