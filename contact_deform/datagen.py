@@ -104,6 +104,32 @@ def _request(scene, collider_name: str, settings: GenerateSettings) -> dict:
             "scene_digest": scene.digest(), "settings": s}
 
 
+def plan_tasks(scene, collider, Q: np.ndarray, nodes: np.ndarray, Rs: np.ndarray,
+               max_depth: float, settings, rng: np.random.Generator,
+               candidate_index=None) -> list[dict]:
+    """Tasks (the plan layout) for configurations Q (c, D), contact nodes (l,),
+    rotations Rs (k, 3, 3): each an increasing noisy depth sequence with its collider poses.
+    candidate_index: (c,) index of each configuration among its candidates."""
+    M, tasks, faces = settings.depths, [], scene.mesh.faces
+    cand = range(len(Q)) if candidate_index is None else candidate_index
+    for c, (q, qi) in enumerate(zip(Q, cand)):
+        xs = scene.subspace.deform(q)
+        nrm = sampling.vertex_normals(xs, faces, settings.normal_smoothing)
+        for k_loc, node in enumerate(nodes):
+            for k_rot, R in enumerate(Rs):
+                t = len(tasks)
+                depths = sampling.depth_schedule(max_depth, M, settings.depth_noise, rng)
+                trans = [sampling.place_collider(collider, R, xs[node], nrm[node], d).t
+                         for d in depths]
+                tasks.append({"task": t, "config_index": c, "candidate_index": int(qi),
+                              "location_index": k_loc,
+                              "contact_node": int(node), "rotation_index": k_rot,
+                              "point": xs[node].tolist(), "normal": nrm[node].tolist(),
+                              "depths": depths.tolist(), "translations": np.asarray(trans).tolist(),
+                              "samples": list(range(t * M, (t + 1) * M))})
+    return tasks
+
+
 def build_plan(scene, collider_name: str, settings: GenerateSettings) -> dict:
     """The sample plan as plain data (saved as DIR/plan.json)."""
     if collider_name not in scene.colliders:
@@ -140,23 +166,7 @@ def build_plan(scene, collider_name: str, settings: GenerateSettings) -> dict:
     Rs = sampling.select_rotations(settings.rotations + k_r, rng_rot,
                                    settings.rotation_candidates)[k_r:]
     M = settings.depths
-    tasks = []
-    for c, qi in enumerate(ci):
-        xs = sub.deform(Q[qi])
-        nrm = sampling.vertex_normals(xs, faces, settings.normal_smoothing)
-        for li, node in enumerate(nodes):
-            for k, R in enumerate(Rs):
-                t = len(tasks)
-                depths = sampling.depth_schedule(max_depth, M, settings.depth_noise, rng_depth)
-                trans = [sampling.place_collider(collider, R, xs[node], nrm[node], d).t
-                         for d in depths]
-                tasks.append({"task": t, "config_index": c, "candidate_index": int(qi),
-                              "location_index": li,
-                              "contact_node": int(node), "rotation_index": k,
-                              "point": xs[node].tolist(), "normal": nrm[node].tolist(),
-                              "depths": depths.tolist(),
-                              "translations": np.asarray(trans).tolist(),
-                              "samples": list(range(t * M, (t + 1) * M))})
+    tasks = plan_tasks(scene, collider, Q[ci], nodes, Rs, max_depth, settings, rng_depth, ci)
     return {"format": PLAN_FORMAT, "request": _request(scene, collider_name, settings),
             "max_depth": float(max_depth), "configuration_candidates": int(len(Q)),
             "configuration_candidate_indices": ci.tolist(), "configuration_seconds": t_conf,

@@ -79,30 +79,7 @@ def _spread(row, n_cand: int, n: int, start: int) -> np.ndarray:
     return sampling.furthest_point_indices(row, n, start)
 
 
-def plan_tasks(scene, collider, Q: np.ndarray, nodes: np.ndarray, Rs: np.ndarray,
-               max_depth: float, settings, rng: np.random.Generator,
-               candidate_index=None) -> list[dict]:
-    """Tasks (datagen.build_plan's layout) for configurations Q (c, D), contact nodes (l,),
-    rotations Rs (k, 3, 3): each an increasing noisy depth sequence with its collider poses.
-    candidate_index: (c,) index of each configuration among its candidates."""
-    M, tasks, faces = settings.depths, [], scene.mesh.faces
-    cand = range(len(Q)) if candidate_index is None else candidate_index
-    for c, (q, qi) in enumerate(zip(Q, cand)):
-        xs = scene.subspace.deform(q)
-        nrm = sampling.vertex_normals(xs, faces, settings.normal_smoothing)
-        for k_loc, node in enumerate(nodes):
-            for k_rot, R in enumerate(Rs):
-                t = len(tasks)
-                depths = sampling.depth_schedule(max_depth, M, settings.depth_noise, rng)
-                trans = [sampling.place_collider(collider, R, xs[node], nrm[node], d).t
-                         for d in depths]
-                tasks.append({"task": t, "config_index": c, "candidate_index": int(qi),
-                              "location_index": k_loc,
-                              "contact_node": int(node), "rotation_index": k_rot,
-                              "point": xs[node].tolist(), "normal": nrm[node].tolist(),
-                              "depths": depths.tolist(), "translations": np.asarray(trans).tolist(),
-                              "samples": list(range(t * M, (t + 1) * M))})
-    return tasks
+plan_tasks = datagen.plan_tasks  # one task layout for training and held-out plans
 
 
 def heldout_plan(scene, collider_name: str, train_plan: dict,

@@ -148,6 +148,11 @@ def speed_error_plot(path: str | Path, points: list[dict], sizes: list[dict] | N
     ax.set_ylim(bottom=-0.03)
     ax.grid(True, which="both", alpha=0.3)
     ax.set_title(title, fontsize=9)
+    return _save(plt, fig, path)
+
+
+def _save(plt, fig, path: str | Path) -> Path:
+    """Lay out, write and close a figure."""
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path)
@@ -171,8 +176,4 @@ def error_configurations_plot(path: str | Path, counts: list[int], curves: dict[
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
