@@ -11,6 +11,7 @@ defaults:
   depth_noise: 0.3            # uniform, fraction of the depth spacing
   rotation_candidates: 2000   # random rotations the SO(3) FPS picks from
   region_min_z_fraction: 0.0
+  region_box: null            # [[x0,y0,z0],[x1,y1,z1]] rest frame [m]: contact only inside
   normal_smoothing: 2
   skip_configurations: 0      # held-out sets: skip the training set's furthest-point picks
   skip_locations: 0
@@ -43,6 +44,10 @@ duck:
 
 hand:
   configurations: 1           # the paper: one pose for the hand
+  # Model only what the scene needs: its colliders press the palm (ros/driver.py). Pressing
+  # a thin finger with the subspace held fixed bends the whole finger (|r| 10-35 x the depth,
+  # a non-local response that belongs to the bones' dynamics, not to a contact field).
+  region_box: [[-0.05, 0.0, -0.05], [0.045, 0.095, 0.05]]
   rotations: 6
   variants:
     small: {configurations: 1, locations: 4, rotations: 2, depths: 3,

@@ -12,8 +12,13 @@ train:
   edge_weight: 1.0      # surface-edge difference term (Sec. 4.1)
   edge_fraction: 0.25
   near_threshold: 0.01  # |r| above this x the sample's max: near contact, always kept
-  far_fraction: 0.1     # share of far nodes / edges kept (so the field learns zero there)
+  # share of far nodes / edges kept. 1.0: all. The null-space target is not local: the
+  # constraint U^T d = 0 spreads a counter-displacement over each handle's region (measured on
+  # full jelly + sphere: 12-27% of |r|^2 lies > 4 cm from the collider surface); the report
+  # scores every node, so every node is trained on.
+  far_fraction: 1.0
   relative_weighting: true  # each sample weighted by 1 / its mean |r|^2 (the report's error is per sample)
+  reach_energy: 0.99    # the field's reach: radius holding 99% of each sample's |r|^2 (max over samples)
   val_fraction: 0.2     # configurations held out for validation / early stopping
   patience: 30
   max_steps_per_epoch: 100  # an epoch: a random subset of <= 100 steps (~18 ms each on CPU at 4096)

@@ -133,12 +133,27 @@ class Box(Collider):
         self.radius = float(np.linalg.norm(self.half_extents))
 
     def sdf(self, p):
+        # ``_extruded_sdf`` with axis-aligned slabs, written out (no (k, 3, 3) gradients):
+        # outside |max(w, 0)|, gradient sign(p) max(w, 0) / |.|; inside max_i w_i, gradient
+        # sign(p_j) e_j on the axis j of the largest w (the first of equals, as argmax)
         p = _points(p)
         s = np.where(p >= 0, 1.0, -1.0)
         w = np.abs(p) - self.half_extents
-        g0 = np.zeros((len(p), 3, 3))
-        g0[:, [0, 1, 2], [0, 1, 2]] = s
-        return _extruded_sdf(w, g0)
+        wp = np.maximum(w, 0.0)
+        out = np.sqrt(np.einsum("ij,ij->i", wp, wp))
+        inside = out <= 0.0
+        phi = out
+        grad = s * wp / np.maximum(out, _EPS)[:, None]
+        if inside.any():
+            ii = np.flatnonzero(inside)
+            wi = w[ii]
+            j = np.argmax(wi, axis=1)
+            phi = out.copy()
+            phi[ii] = wi[np.arange(len(ii)), j]
+            gi = np.zeros((len(ii), 3))
+            gi[np.arange(len(ii)), j] = s[ii, j]
+            grad[ii] = gi
+        return phi, grad
 
     def to_trimesh(self):
         return trimesh.creation.box(extents=2 * self.half_extents)

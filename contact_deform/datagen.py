@@ -54,6 +54,7 @@ class GenerateSettings:
     depth_noise: float = 0.3  # uniform noise, fraction of the depth spacing
     rotation_candidates: int = 2000
     region_min_z_fraction: float = 0.0  # contact only above this share of the height
+    region_box: list | None = None  # [[x0,y0,z0],[x1,y1,z1]] rest frame: contact only inside
     normal_smoothing: int = 2  # rounds of vertex-normal averaging (staircase surfaces)
     # Held-out sets: skip the first k furthest-point picks (those of a training set made
     # with the same seed), so the picks are the ones furthest from the training data.
@@ -145,7 +146,8 @@ def build_plan(scene, collider_name: str, settings: GenerateSettings) -> dict:
                                     np.random.SeedSequence(settings.seed).spawn(3))
     mesh, sub = scene.mesh, scene.subspace
     X, faces = mesh.nodes, mesh.faces
-    region = sampling.contact_region(X, faces, scene.fixed_nodes, settings.region_min_z_fraction)
+    region = sampling.contact_region(X, faces, scene.fixed_nodes, settings.region_min_z_fraction,
+                                     settings.region_box)
     t0 = time.perf_counter()
     if scene.skeleton is not None:
         Q = cfgs.skeleton_candidates(scene, settings.candidates, rng_cand)

@@ -77,7 +77,8 @@ class _Field:
         self.reach = float(rt.reach) if rt.reach else np.inf
 
     def __call__(self, s):
-        q, R, t = s["q"], np.asarray(s["R"]), np.asarray(s["t"])
+        q, t = s["q"], np.asarray(s["t"])
+        R = self.rt.field_rotation(np.asarray(s["R"]))  # the field's frame (features.py)
         xs = self.sub.deform(q)
         z = (xs - t) @ R  # collider frame (Eq. 2)
         live = np.flatnonzero(np.einsum("ij,ij->i", z, z) <= self.reach ** 2)
@@ -151,15 +152,18 @@ def _train_cfg(es: EvalSettings):
                                max_steps_per_epoch=es.max_steps_per_epoch, seed=es.seed), raw
 
 
-def train_contact(samples, scene, fcfg, es: EvalSettings):
+def train_contact(samples, scene, fcfg, es: EvalSettings, collider: str):
     """(FieldRuntime, metrics) of a field trained here on ``samples`` (quick settings)."""
+    from .field.features import field_frame
     from .field.model import FieldRuntime
     from .field.train import train_field
 
     tc, _ = _train_cfg(es)
     fcfg = dataclasses.replace(fcfg, n_handles=scene.subspace.n_handles)
-    res = train_field(samples, scene.mesh, scene.subspace, fcfg, tc)
-    meta = {"reach": res.metrics["reach"], "max_displacement": res.metrics["max_displacement"]}
+    frame = field_frame(scene.colliders[collider])
+    res = train_field(samples, scene.mesh, scene.subspace, fcfg, tc, frame=frame)
+    meta = {"reach": res.metrics["reach"], "max_displacement": res.metrics["max_displacement"],
+            "frame": frame}
     return FieldRuntime(res.model, meta=meta), res.metrics
 
 
@@ -258,7 +262,8 @@ def _methods(inp: Inputs, es: EvalSettings, log):
             continue
         log(f"evaluate: training the {name} baseline on {len(inp.train)} samples")
         if name == "dense":  # the same network without W(X) (Eq. 3)
-            rt, m = train_contact(inp.train, scene, dataclasses.replace(fcfg, sparse=False), es)
+            rt, m = train_contact(inp.train, scene, dataclasses.replace(fcfg, sparse=False), es,
+                                  inp.collider)
             fns[name] = _Field(rt, sub)
         else:
             model, m = train_object(inp.train, scene, es)
@@ -314,7 +319,8 @@ def _network_sizes(inp: Inputs, fcfg, cc: dict, es: EvalSettings, log) -> list[d
         if list(widths) == list(fcfg.widths):
             continue
         log(f"evaluate: training contact-centric widths {widths}")
-        rt, _ = train_contact(inp.train, scene, dataclasses.replace(fcfg, widths=widths), es)
+        rt, _ = train_contact(inp.train, scene, dataclasses.replace(fcfg, widths=widths), es,
+                              inp.collider)
         sc = score(_Field(rt, scene.subspace), inp.heldout, scene, col)
         sizes.append({"widths": list(widths), "source": "trained by evaluate.py",
                       **{k: sc[k] for k in keys}})
@@ -334,7 +340,7 @@ def _error_vs_configurations(inp: Inputs, fcfg, es: EvalSettings, log) -> dict |
         keep = set(cfg_ids[:c])  # config_index is the furthest-point order
         sel = [s for s in inp.train if int(s["config_index"]) in keep]
         log(f"evaluate: {c} training configuration(s), {len(sel)} samples")
-        rt, _ = train_contact(sel, scene, fcfg, es)
+        rt, _ = train_contact(sel, scene, fcfg, es, inp.collider)
         om, _ = train_object(sel, scene, es)
         for name, fn in (("contact_centric", _Field(rt, scene.subspace)),
                          ("object_space", _Object(om, scene.subspace))):

@@ -91,7 +91,8 @@ def heldout_plan(scene, collider_name: str, train_plan: dict,
     rng_cand, rng_rot, rng_depth, rng_pick = (
         np.random.default_rng(s) for s in np.random.SeedSequence(settings.seed).spawn(4))
     sub, X, faces = scene.subspace, scene.mesh.nodes, scene.mesh.faces
-    region = sampling.contact_region(X, faces, scene.fixed_nodes, settings.region_min_z_fraction)
+    region = sampling.contact_region(X, faces, scene.fixed_nodes, settings.region_min_z_fraction,
+                                     settings.region_box)
     # configurations: fresh candidates, none equal to a training one, a seeded random
     # choice among them (typical states of the interactions, between the training extremes)
     Qt = np.atleast_2d(np.asarray(train_plan["configurations"], np.float64))

@@ -260,3 +260,47 @@ def test_normalisation_is_isotropic_contact_scaled_and_pooled_per_block():
     np.testing.assert_allclose(nrm.rel_mean, rel.mean(0))
     np.testing.assert_allclose(nrm.rel_std[:, :9], np.sqrt(np.mean(c[..., :9] ** 2)), rtol=1e-12)
     np.testing.assert_allclose(nrm.rel_std[:, 9:], np.sqrt(np.mean(c[..., 9:] ** 2)), rtol=1e-12)
+
+
+def test_sphere_field_frame_ignores_the_collider_rotation_and_training_targets_follow():
+    from contact_deform.colliders import Box, Sphere
+    from contact_deform.field.features import field_frame, frame_rotation
+    from contact_deform.field.train import TrainConfig, build_data
+
+    assert field_frame(Sphere(0.02)) == "translation"
+    assert field_frame({"shape": "sphere", "radius": 0.02}) == "translation"
+    assert field_frame(Box(np.full(3, 0.02))) == "collider" and field_frame(None) == "collider"
+    with pytest.raises(ValueError):
+        frame_rotation(np.eye(3), "object")
+    mesh, sub = toy_subspace()
+    H = sub.n_handles
+    m = random_field(H, True)
+    q = sub.rest_state()
+    x = sub.deform(q)[:7]
+    W = sub.weights[:7]
+    (R1, t), (R2, _) = pose(1), pose(2)
+    F = sub.frames(q)
+    rt = FieldRuntime(m, dtype=np.float64, meta={"frame": "translation"})
+    np.testing.assert_allclose(rt.displacement(x, W, F, R1, t), rt.displacement(x, W, F, R2, t),
+                               atol=1e-15)
+    rc = FieldRuntime(m, dtype=np.float64, meta={})
+    assert np.abs(rc.displacement(x, W, F, R1, t) - rc.displacement(x, W, F, R2, t)).max() > 1e-6
+    # build_data in the translation frame: z and r in world axes, whatever R the sample has
+    rng = np.random.default_rng(3)
+    d = rng.normal(size=(mesh.n_nodes, 3)) * 1e-3  # a world displacement
+    smp = {"r": d @ R1, "q": q, "R": R1, "t": t, "config_index": 0, "contact_node": 0}
+    data = build_data([smp], mesh, sub, TrainConfig(far_fraction=1.0), frame="translation")
+    np.testing.assert_allclose(data.nodes.r, d[data.nodes.node], atol=1e-15)
+    np.testing.assert_allclose(data.nodes.z, (x := sub.deform(q))[data.nodes.node] - t, atol=1e-15)
+    np.testing.assert_allclose(data.rel[0], relative_frames(F, np.eye(3), t), atol=1e-15)
+
+
+def test_reach_holds_the_stated_share_of_each_samples_energy():
+    from contact_deform.field.train import energy_radius
+
+    dist = np.array([0.01, 0.02, 0.03, 0.04])
+    e = np.array([50.0, 40.0, 9.0, 1.0])
+    assert energy_radius(dist, e, 0.9) == 0.02  # 50 + 40 = 90% within 2 cm
+    assert energy_radius(dist, e, 0.99) == 0.03
+    assert energy_radius(dist[::-1], e[::-1], 0.5) == 0.01  # order does not matter
+    assert energy_radius(dist, np.zeros(4), 0.99) == 0.0

@@ -89,6 +89,7 @@ def main(argv=None) -> int:
 
         samples = SampleSet(args.data)
         meta = samples.meta
+        from ..field.features import field_frame
         from ..scenes import build_scene
 
         scene = build_scene(meta["scene"], meta.get("variant", "full"))
@@ -109,9 +110,10 @@ def main(argv=None) -> int:
             model.save(out, ck_meta)
         else:
             fcfg = dataclasses.replace(fcfg, n_handles=scene.subspace.n_handles)
-            res = train_field(chosen, scene.mesh, scene.subspace, fcfg, tcfg)
+            frame = field_frame(meta.get("collider_params"))
+            res = train_field(chosen, scene.mesh, scene.subspace, fcfg, tcfg, frame=frame)
             metrics = res.metrics
-            ck_meta.update(metrics=metrics, reach=metrics["reach"],
+            ck_meta.update(metrics=metrics, reach=metrics["reach"], frame=frame,
                            max_displacement=metrics["max_displacement"],
                            history=[{k: v for k, v in h.items()} for h in res.history[-5:]])
             save_checkpoint(out, res.model, res.model.config, res.normalisation, ck_meta)

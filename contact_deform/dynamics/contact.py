@@ -28,6 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 
 from ..geometry import Pose
 from .basis import PointBasis  # noqa: F401 - re-exported (simulator, reduced)
@@ -75,6 +76,13 @@ class ColliderStage:
     W: object = None  # (p, H) csr weight rows of the candidates (fields only)
     phi: np.ndarray | None = None  # (p,) SDF at the candidates' x_s, where already known
     fidx: np.ndarray | None = None  # positions into cand the field runs on (None: all); W's rows
+    # field on the tet nodes (SimConfig.field_points = "nodes"; None: on the render points):
+    nodes: np.ndarray | None = None  # (m,) node indices within reach
+    xn: np.ndarray | None = None  # (m, 3) their world positions at the substep's first iterate
+    Wn: object = None  # (m, H) csr their subspace weights (the field's W(X))
+    E: tuple | None = None  # ((p, L) node indices, (p, L) weights) of cand: u_s = E u_nodes
+    n_nodes: int = 0  # nodes in the mesh
+    du: np.ndarray | None = None  # (p, 3) E u_n of cand (computed once)
 
 
 class RadialField:
@@ -88,6 +96,7 @@ class RadialField:
         self.reach = reach
         self.max_displacement = max_displacement
         self.frames = None
+        self.accepts_padded_weights = True  # W also as padded rows (idx, val)
 
     def prepare(self, frames: np.ndarray, R: np.ndarray, t: np.ndarray) -> None:
         self.frames = frames
@@ -95,13 +104,44 @@ class RadialField:
     def evaluate(self, z: np.ndarray, W, grad: bool = False):
         e = self.amp * np.exp(-np.einsum("ij,ij->i", z, z) / self.sigma ** 2)
         if self.gain and W is not None:
-            H = W.shape[1]
-            e = e * (1.0 + self.gain * (W @ np.arange(H, dtype=float)) / H)
+            if isinstance(W, tuple):  # padded rows (idx, val); padding idx = H, val 0
+                H = len(self.frames) if self.frames is not None else int(W[0].max()) + 1
+                e = e * (1.0 + self.gain * (W[1] * W[0]).sum(axis=1) / H)
+            else:
+                H = W.shape[1]
+                e = e * (1.0 + self.gain * (W @ np.arange(H, dtype=float)) / H)
         r = e[:, None] * z
         if not grad:
             return r, None
         drdz = e[:, None, None] * (np.eye(3)[None] - 2.0 / self.sigma ** 2 * z[:, :, None] * z[:, None, :])
         return r, drdz
+
+
+def _rows(W, idx):
+    """Rows idx of a weight matrix: csr, or padded rows (idx (k, L), val (k, L))."""
+    return (W[0][idx], W[1][idx]) if isinstance(W, tuple) else W[idx]
+
+
+def _embed_apply(Ei: np.ndarray, Ew: np.ndarray, Un: np.ndarray) -> np.ndarray:
+    """(p, c) sum_l Ew[:, l] Un[Ei[:, l]] for padded embedding rows: node indices Ei (p, L)
+    (padding: a zero row of Un), weights Ew (p, L), Un (n + 1, c) -- a csr product
+    (scipy's kernel directly where available: the matrix constructor's checks cost more
+    than the product at a few thousand rows)."""
+    p, L = Ei.shape
+    ip = np.arange(0, p * L + 1, L, dtype=np.int64)
+    Un = np.ascontiguousarray(Un, np.float64)
+    if _csr_matvecs is not None and Ei.dtype == np.int64:
+        out = np.zeros((p, Un.shape[1]))
+        _csr_matvecs(p, Un.shape[0], Un.shape[1], ip, np.ascontiguousarray(Ei).ravel(),
+                     np.ascontiguousarray(Ew, np.float64).ravel(), Un.ravel(), out.ravel())
+        return out
+    return sp.csr_matrix((Ew.ravel(), Ei.ravel(), ip), shape=(p, Un.shape[0])) @ Un
+
+
+try:  # scipy's csr kernel (private; the public product above is the fallback)
+    from scipy.sparse._sparsetools import csr_matvecs as _csr_matvecs
+except ImportError:  # pragma: no cover
+    _csr_matvecs = None
 
 
 def _clamp(du: np.ndarray, J: np.ndarray | None, limit: float):
@@ -163,37 +203,28 @@ class SurfaceContact:
             for st in stages:
                 if st.phi is not None and st.field is None:  # x0 = x_s there: known already
                     phi = st.phi
-                else:
-                    phi, _ = st.collider.sdf_world(st.pose, self.x0[st.cand])
+                else:  # the SDF only where the bounding sphere allows phi < near
+                    xc = self.x0[st.cand]
+                    dc = xc - st.pose.t
+                    rb = st.collider.radius + near
+                    inb = np.flatnonzero(np.einsum("ij,ij->i", dc, dc) < rb * rb)
+                    phi = np.full(len(xc), np.inf)
+                    if len(inb):
+                        phi[inb] = st.collider.sdf_world(st.pose, xc[inb])[0]
                 keep[st.cand[phi < near]] = True
                 phis.append(phi)
             self.near = np.flatnonzero(keep)
-            self.J0 = np.broadcast_to(np.eye(3), (len(active), 3, 3)).copy()
+            # J0 on the near rows only (I elsewhere: those keep the constant u(xs0))
+            self.J0n = np.broadcast_to(np.eye(3), (len(self.near), 3, 3)).copy()
             if any(st.field is not None for st in stages) and len(self.near):
                 nf = self.n_field_points
                 xn, Jn, _ = self._field_at(xs0, True, rows=self.near)
                 self.n_field_points = nf
-                self.J0[self.near] = Jn
+                self.J0n = Jn
         else:
             self.near = np.arange(len(active))
         self.basis = point_basis.take(active[self.near])  # energy / gradient rows
         self._fast = None
-        if linearised:
-            # x = xs0 + du0 + J0 (xs - xs0) on the near rows is affine in q: compose it with
-            # the basis once, x = JB q[cols] + c (one einsum per energy call). Valid while
-            # no |u| can exceed the clamp: |u| <= |du0| + |J0 - I|_F |xs - xs0| <= limit.
-            nr = self.near
-            J0n, xs0n = self.J0[nr], xs0[nr]
-            du0 = self.x0[nr] - xs0n
-            if any(st.field is not None for st in stages):
-                JB = np.einsum("pij,pjl->pil", J0n, self.basis.vals)
-                c = np.einsum("pij,pj->pi", J0n, self.basis.off) + du0 - \
-                    np.einsum("pij,pj->pi", J0n - np.eye(3), xs0n)
-                a = float(np.sqrt(np.einsum("ij,ij->i", du0, du0).max(initial=0.0)))
-                b = float(np.sqrt(((J0n - np.eye(3)) ** 2).sum(axis=(1, 2)).max(initial=0.0)))
-            else:  # subspace only: x = x_s
-                JB, c, a, b = self.basis.vals, self.basis.off, 0.0, 0.0
-            self._fast = [JB, c, a, b, col_max]
         self.q0 = None  # the state at xs0 (set by the caller: enables the composed map)
         pos = -np.ones(len(active), np.int64)
         pos[self.near] = np.arange(len(self.near))
@@ -212,6 +243,21 @@ class SurfaceContact:
         lookup = np.full(d + 1, len(U), np.int64)
         lookup[U] = np.arange(len(U))
         self._U, self._loc = U, lookup[self.basis.cols]
+        if linearised:
+            # x = x0 + J0 (xs - xs0) on the near rows is affine in q: x = J0 xs + c with
+            # xs = B q + o (the padded basis rows; J0 applied per row, no composed copy).
+            # Valid while no |u| can exceed the clamp: |u| <= |du0| + |J0 - I|_F |xs - xs0|.
+            nr = self.near
+            J0n, xs0n = self.J0n, xs0[nr]
+            du0 = self.x0[nr] - xs0n
+            if any(st.field is not None for st in stages):
+                c = self.x0[nr] - np.einsum("pij,pj->pi", J0n, xs0n)
+                a = float(np.sqrt(np.einsum("ij,ij->i", du0, du0).max(initial=0.0)))
+                b = float(np.sqrt(((J0n - np.eye(3)) ** 2).sum(axis=(1, 2)).max(initial=0.0)))
+                J = J0n
+            else:  # subspace only: x = x_s
+                c, a, b, J = None, 0.0, 0.0, None
+            self._fast = [J, c, a, b, col_max]
         self.x_last = None
         self.umax = 0.0
 
@@ -229,6 +275,9 @@ class SurfaceContact:
         nf = 0
         for st in self.stages:
             if st.field is None:
+                continue
+            if st.nodes is not None:
+                nf += self._node_field(st, x, J, None if rows is None else pos)
                 continue
             cand, W = (st.cand, st.W) if st.fidx is None else (st.cand[st.fidx], st.W)
             if rows is not None:
@@ -274,9 +323,97 @@ class SurfaceContact:
         un = np.einsum("ij,ij->i", du, du)
         return x, J, float(np.sqrt(un.max(initial=0.0)))
 
+    def _node_field(self, st: ColliderStage, x: np.ndarray, J: np.ndarray | None,
+                    pos: np.ndarray | None) -> int:
+        """Add the displacement of a field evaluated at the tet nodes to x (and its Jacobian
+        to J): u_s = E u_n, dx/dx_s = I + E (du_n/dx_n) -- the embedding is linear, and the
+        taper is applied at the nodes (smooth in space and time: no seam). ``pos``: (|A|,)
+        position of each active point in the output rows (-1: not wanted), or None (all).
+        The nodes are at their positions at xs0 (the linearised path evaluates there only):
+        u_n once for every candidate, du_n/dx_n only at the nodes the wanted rows use.
+        Returns the nodes evaluated."""
+        nf = 0
+        if st.du is None:
+            st.du, _, nf = self._node_eval(st, None, False)
+        cand, du, sel = st.cand, st.du, None
+        if pos is not None:
+            pc = pos[cand]
+            sel = np.flatnonzero(pc >= 0)
+            cand, du = pc[sel], du[sel]
+        x[cand] += du
+        if J is not None:
+            _, dJ, nf = self._node_eval(st, sel, True)
+            J[cand] += dJ
+        return nf
+
+    def _node_eval(self, st: ColliderStage, sel: np.ndarray | None, grad: bool):
+        """(E u_n (p, 3), E du_n/dx_n (p, 3, 3) or None, nodes evaluated) at the candidates
+        ``sel`` (positions into st.cand; None: all) from the field at the nodes they use."""
+        Ei, Ew = st.E  # (p, L) node indices and barycentric weights of the candidates
+        if sel is not None:
+            Ei, Ew = Ei[sel], Ew[sel]
+        p, n_all = len(Ei), st.n_nodes
+        nodes, xn, Wn = st.nodes, st.xn, st.Wn
+        if sel is not None and len(nodes):  # only the nodes these rows use
+            used = np.zeros(n_all + 1, bool)
+            used[Ei] = True
+            keep = np.flatnonzero(used[nodes])
+            if len(keep) < len(nodes):
+                nodes, xn, Wn = nodes[keep], xn[keep], _rows(Wn, keep)
+        zero = (np.zeros((p, 3)), np.zeros((p, 3, 3)) if grad else None, 0)
+        if len(nodes) == 0 or p == 0:
+            return zero
+        R, t = st.pose.R, st.pose.t
+        zc = (xn - t) @ R  # (m, 3) collider frame
+        dist = np.sqrt(np.einsum("ij,ij->i", zc, zc))
+        s, ds = taper(dist, st.reach, self.taper_width)
+        live = np.flatnonzero(s > 0)
+        if len(live) == 0:
+            return zero
+        if len(live) < len(nodes):
+            zc, dist, s, ds, nodes, Wn = zc[live], dist[live], s[live], ds[live], nodes[live], \
+                _rows(Wn, live)
+        r, drdz = st.field.evaluate(zc, Wn, grad=grad)
+        r = np.asarray(r, np.float64)
+        drdz = np.asarray(drdz, np.float64) if grad else None
+        rn = np.sqrt(np.einsum("ij,ij->i", r, r))
+        over = rn > st.limit
+        if over.any():  # clamp implausible outputs (stability), exact Jacobian of the clamp
+            sc = st.limit / rn[over]
+            rh = r[over] / rn[over, None]
+            if grad:
+                Pm = np.eye(3)[None] - rh[:, :, None] * rh[:, None, :]
+                drdz[over] = sc[:, None, None] * (Pm @ drdz[over])
+            r[over] = r[over] * sc[:, None]
+        rw = r @ R.T  # (m, 3) world
+        m = len(nodes)
+        # per node u (3) [| du/dx (9)], zero off the live nodes (and on the padding row n)
+        Un = np.zeros((n_all + 1, 12 if grad else 3))
+        Un[nodes, :3] = s[:, None] * rw
+        if grad:  # R drdz R^T as two GEMMs, plus the taper's (R r) s' n^T
+            A = (drdz.reshape(-1, 3) @ R.T).reshape(m, 3, 3).transpose(1, 0, 2).reshape(3, -1)
+            Jr = (R @ A).reshape(3, m, 3).transpose(1, 0, 2)
+            nw = (zc / np.maximum(dist, 1e-12)[:, None]) @ R.T
+            Un[nodes, 3:] = (s[:, None, None] * Jr + (ds[:, None] * rw)[:, :, None] *
+                             nw[:, None, :]).reshape(m, 9)
+        out = _embed_apply(Ei, Ew, Un)
+        return out[:, :3], (out[:, 3:].reshape(p, 3, 3) if grad else None), m
+
     def _linear(self, xs: np.ndarray, rows, grad: bool):
-        """Linearised x (and J) at rows of A for xs (len(rows), 3)."""
-        J0 = self.J0[rows]
+        """Linearised x (and J) at rows of A for xs (len(rows), 3): rows = self.near (J0n),
+        or slice(None) (all of A; J0 = I off the near rows)."""
+        if isinstance(rows, slice):
+            du = self.x0 - self.xs0
+            nr = self.near
+            J = None
+            if len(nr):
+                du[nr] += np.einsum("pij,pj->pi", self.J0n - np.eye(3), xs[nr] - self.xs0[nr])
+            if grad:
+                J = np.broadcast_to(np.eye(3), (len(xs), 3, 3)).copy()
+                J[nr] = self.J0n
+            du, J = _clamp(du, J, self.limit)
+            return xs + du, J
+        J0 = self.J0n
         du = (self.x0[rows] - self.xs0[rows]) + np.einsum("pij,pj->pi", J0 - np.eye(3),
                                                          xs - self.xs0[rows])
         du, J = _clamp(du, J0 if grad else None, self.limit)
@@ -294,11 +431,25 @@ class SurfaceContact:
         return x
 
     # ---- energy ----------------------------------------------------------------------
-    def energy(self, q: np.ndarray, grad: bool = False):
-        """E [J]; with grad also g (d,) and the Gauss-Newton Hessian H (d, d)."""
+    def energy(self, q: np.ndarray, grad: bool = False, compact: bool = False):
+        """E [J]; with grad also g (d,) and the Gauss-Newton Hessian H (d, d) -- or, with
+        ``compact``, H as (dofs U (u,), H_UU (u, u)): zero outside U (the Newton solve's
+        Schur complement works on U only)."""
+        out = self._energy(q, grad)
+        if not grad or compact:
+            return out
+        E, g, (U, HU) = out
+        d = self.basis.n_dof
+        if len(U) == d:
+            return E, g, HU
+        H = np.zeros((d, d))
+        H[np.ix_(U, U)] = HU
+        return E, g, H
+
+    def _energy(self, q: np.ndarray, grad: bool):
         fast = self._fast is not None and self.q0 is not None
         if fast:
-            JB, c, a, b, colmax = self._fast
+            _, c, a, b, colmax = self._fast
             if colmax is None:  # the largest |basis entry| per dof over the near rows
                 colmax = np.zeros(self.basis.n_dof + 1)
                 np.maximum.at(colmax, self.basis.cols.ravel(),
@@ -337,7 +488,7 @@ class SurfaceContact:
         g = self.basis.grad(gs)
         d = self.basis.n_dof
         if not hit_rows:
-            return E, g, np.zeros((d, d))
+            return E, g, (self._U[:0], np.zeros((0, 0)))
         rows, nn, kk = np.concatenate(hit_rows), np.concatenate(hit_n), np.concatenate(hit_k)
         if self.hessian_rows and len(rows) > self.hessian_rows:
             # an inexact Newton matrix: evenly strided rows, rescaled (the gradient stays exact)
@@ -346,66 +497,70 @@ class SurfaceContact:
             rows, nn = rows[sel], nn[sel]
         # Gauss-Newton: each penetrating (point, collider) is rank one, k a (J^T n)(J^T n)^T
         m = np.einsum("pji,pj->pi", J[rows], nn) * np.sqrt(kk)[:, None]
-        return E, g, self.basis.gram(rows, m[:, :, None])
+        return E, g, (np.arange(d), self.basis.gram(rows, m[:, :, None]))
 
     def _energy_fast(self, q: np.ndarray, grad: bool, motion: float):
-        """``energy`` on the composed affine map x = JB q + c. Only the rows that can
-        penetrate are evaluated: |x - x0| <= motion and the SDF is 1-Lipschitz, so a row
-        with phi(x0) >= motion has phi(x) >= 0 (no energy, gradient or Hessian)."""
-        JB, c, _, _, _ = self._fast
-        qe = np.append(q, 0.0)
-        cols = self.basis.cols
+        """``energy`` on the affine map x = J0 (B q + o) + c of the near rows (one einsum
+        over their padded basis rows, J0 per row). Only the rows that can penetrate go
+        through the SDF: |x - x0| <= motion and the SDF is 1-Lipschitz, so a row with
+        phi(x0) >= motion has phi(x) >= 0 (no energy, gradient or Hessian)."""
+        J0, c = self._fast[0], self._fast[1]
+        vals, cols = self.basis.vals, self.basis.cols
         d = self.basis.n_dof
+        x_all = None
         E = 0.0
         hit_rows, hit_n, hit_k, hit_g = [], [], [], []
         for st, cn, phi0 in zip(self.stages, self.cand_near, self.phi0_near):
             sub = cn[phi0 < motion]
             if len(sub) == 0:
                 continue
-            JBs = JB[sub]  # (s, 3, L) gathered once, reused by the gradient and the Hessian
-            cs = cols[sub]
-            x = np.einsum("pal,pl->pa", JBs, qe[cs]) + c[sub]
-            phi, n = st.collider.sdf_world(st.pose, x)
+            if x_all is None:  # every near row at once (cheaper than gathering subsets)
+                qe = np.append(q, 0.0)
+                x_all = np.einsum("pal,pl->pa", vals, qe[cols]) + self.basis.off
+                if J0 is not None:
+                    x_all = np.einsum("pij,pj->pi", J0, x_all) + c
+            phi, n = st.collider.sdf_world(st.pose, x_all[sub])
             hit = phi < 0
             if not hit.any():
                 continue
             pen = phi[hit]
-            ka = self.k_a[self.near[sub[hit]]]
+            rows = sub[hit]
+            ka = self.k_a[self.near[rows]]
             E += 0.5 * float(ka @ (pen * pen))
             if grad:
-                hit_rows.append((JBs[hit], cs[hit], sub[hit]))
+                hit_rows.append(rows)
                 hit_n.append(n[hit])
                 hit_k.append(ka)
                 hit_g.append((ka * pen)[:, None] * n[hit])
         if not grad:
             return E
-        g = np.zeros(d)
         if not hit_rows:
-            return E, g, np.zeros((d, d))
+            return E, np.zeros(d), (self._U[:0], np.zeros((0, 0)))
         if len(hit_rows) == 1:
-            (JBr, cr, rows), nn, kk, gx = hit_rows[0], hit_n[0], hit_k[0], hit_g[0]
+            rows, nn, kk, gx = hit_rows[0], hit_n[0], hit_k[0], hit_g[0]
         else:
-            JBr = np.concatenate([h[0] for h in hit_rows])
-            cr = np.concatenate([h[1] for h in hit_rows])
-            rows = np.concatenate([h[2] for h in hit_rows])
+            rows = np.concatenate(hit_rows)
             nn, kk, gx = np.concatenate(hit_n), np.concatenate(hit_k), np.concatenate(hit_g)
-        # g = sum over the hit rows of (J0 B)_i^T g_x,i
-        w = np.einsum("pal,pa->pl", JBr, gx)
-        g = np.bincount(cr.ravel(), weights=w.ravel(), minlength=d + 1)[:-1]
+        # g = sum over the hit rows of B_i^T J0_i^T g_x,i
+        if J0 is not None:
+            gx = np.einsum("pji,pj->pi", J0[rows], gx)
+        w = np.einsum("pal,pa->pl", vals[rows], gx)
+        g = np.bincount(cols[rows].ravel(), weights=w.ravel(), minlength=d + 1)[:-1]
         if self.hessian_rows and len(rows) > self.hessian_rows:
             # an inexact Newton matrix: evenly strided rows, rescaled (the gradient stays exact)
             sel = np.linspace(0, len(rows) - 1, self.hessian_rows).astype(np.int64)
             kk = kk[sel] * (kk.sum() / kk[sel].sum())
-            rows, nn, JBr = rows[sel], nn[sel], JBr[sel]
-        # Gauss-Newton rows sqrt(k a) n^T (J0 B), one GEMM on the near rows' dofs U only
-        gr = np.einsum("pal,pa->pl", JBr, nn * np.sqrt(kk)[:, None])  # (p, L)
+            rows, nn = rows[sel], nn[sel]
+        # Gauss-Newton rows sqrt(k a) n^T J0 B, one GEMM on the near rows' dofs U only
+        m = nn * np.sqrt(kk)[:, None]
+        if J0 is not None:
+            m = np.einsum("pji,pj->pi", J0[rows], m)
+        gr = np.einsum("pal,pa->pl", vals[rows], m)  # (p, L)
         U = self._U
         G = np.zeros((len(rows), len(U) + 1))
         G[np.arange(len(rows))[:, None], self._loc[rows]] = gr
         G = G[:, :-1]
-        H = np.zeros((d, d))
-        H[np.ix_(U, U)] = G.T @ G
-        return E, g, H
+        return E, g, (U, G.T @ G)
 
     def report(self, names: list[str]) -> dict[str, ContactInfo]:
         """Per-collider ContactInfo at the state of the last ``final``."""

@@ -174,7 +174,20 @@ class ReducedElastic:
         self.wvol = self.model.wvol  # (c,) weight x rest volume [m^3]
         from .contact import PointBasis
 
-        self.Gd = PointBasis.from_csr(self.G, self.f0, block=9).dense()  # (c, 9, d) dense G
+        pb = PointBasis.from_csr(self.G, self.f0, block=9)
+        self.Gd = pb.dense()  # (c, 9, d) dense G
+        # the Hessian by groups of elements touching the same dofs: each group one GEMM on
+        # its own dofs (an element's F depends on ~1/8 of the hand's dofs), scattered once
+        d = self.G.shape[1]
+        groups: dict[bytes, list[int]] = {}
+        for e in range(len(pb.cols)):
+            groups.setdefault(pb.cols[e].tobytes(), []).append(e)
+        self._groups = []  # (elements (g,), dofs (l,), G on them (g, 9, l))
+        for es in groups.values():
+            es = np.asarray(es, np.int64)
+            cc = pb.cols[es[0]]
+            m = cc < d
+            self._groups.append((es, cc[m], np.ascontiguousarray(pb.vals[es][:, :, m])))
 
     @classmethod
     def with_cubature(cls, mesh: TetMesh, material: Material, subspace: LinearSubspace,
@@ -223,7 +236,11 @@ class ReducedElastic:
         """(E, g (d,), H (d, d) dense)."""
         psi, P, H9 = self.model.law.terms(self.deformation_gradients(q), project=project)
         g = self.GT @ (self.wvol[:, None] * P.reshape(-1, 9)).ravel()
-        # H = sum_e G_e^T (w V dPdF)_e G_e as one GEMM (dense: the subspace couples widely)
-        Gd = self.Gd
-        H = Gd.reshape(-1, Gd.shape[2]).T @ ((H9 * self.wvol[:, None, None]) @ Gd).reshape(-1, Gd.shape[2])
+        # H = sum_e G_e^T (w V dPdF)_e G_e, per group of elements with the same dofs
+        Hw = H9 * self.wvol[:, None, None]
+        d = self.G.shape[1]
+        H = np.zeros((d, d))
+        for es, cc, V in self._groups:
+            n = len(cc)
+            H[np.ix_(cc, cc)] += V.reshape(-1, n).T @ (Hw[es] @ V).reshape(-1, n)
         return float(self.wvol @ psi), g, H

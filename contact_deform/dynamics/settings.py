@@ -28,6 +28,11 @@ class SimConfig:
     bone_spring_frequency: float = 60.0
     tether_frequency: float = 0.0
     field_linearised: bool = True
+    # where the learned fields are evaluated (issue 6): "nodes" -- at the tet nodes within
+    # reach (the points the training targets live on), carried to the render vertices by the
+    # barycentric embedding (u_s = E u_nodes, dx/dx_s likewise), or "surface" -- at every
+    # render vertex within reach. "nodes" needs field_linearised (else "surface" is used).
+    field_points: str = "nodes"
     contact_hessian_rows: int = 256
     culling: bool = True
     reach: float = 0.02
@@ -52,11 +57,12 @@ class SimConfig:
             "reach": self.reach > 0, "taper_width": 0 < self.taper_width <= self.reach,
             "reach_margin": self.reach_margin >= 0, "max_vertex_step": self.max_vertex_step > 0,
             "recovery_substeps": self.recovery_substeps >= 1,
+            "field_points": self.field_points in ("nodes", "surface"),
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
             raise ConfigError(f"SimConfig: out of range: " + ", ".join(
-                f"{k}={getattr(self, k)!r}" for k in bad) + " (taper_width must lie in (0, reach])")
+                f"{k}={getattr(self, k)!r}" for k in bad) + " (taper_width must lie in (0, reach]; field_points is 'nodes' or 'surface')")
         if len(tuple(self.gravity)) != 3:
             raise ConfigError(f"SimConfig.gravity: expected 3 numbers, found {self.gravity!r}")
 

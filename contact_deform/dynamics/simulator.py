@@ -37,6 +37,22 @@ from .settings import SimConfig
 __all__ = ["Simulator", "SimConfig", "StepResult", "ContactInfo", "RadialField", "load_fields"]
 
 
+def _padded_rows(A: sp.csr_matrix) -> tuple[np.ndarray, np.ndarray]:
+    """(k, L) column indices (padding: the column count) and (k, L) values (padding 0) of
+    the rows of a csr (k, n), L its largest row length."""
+    A = sp.csr_matrix(A)
+    k, n = A.shape
+    cnt = np.diff(A.indptr)
+    L = max(int(cnt.max(initial=0)), 1)
+    idx = np.full((k, L), n, np.int64)
+    val = np.zeros((k, L))
+    row = np.repeat(np.arange(k), cnt)
+    slot = np.arange(A.nnz) - A.indptr[row]
+    idx[row, slot] = A.indices
+    val[row, slot] = A.data
+    return idx, val
+
+
 class Simulator:
     """Subspace dynamics of one scene with per-collider learned contact fields.
 
@@ -80,6 +96,11 @@ class Simulator:
         # the same map factored, x_s = E (B q + o): ~5x fewer nonzeros than B_surf (a render
         # point's row couples every dof of its tet's four nodes)
         self._embed = sp.csr_matrix(surf.embed)  # (k, n)
+        # the same embedding padded per render point: (k, L) node indices (padding: n, the
+        # zero row of the node arrays) and (k, L) weights (padding: 0)
+        self._emb_idx, self._emb_w = _padded_rows(self._embed)
+        self._embed_pat = self._embed.copy()  # its pattern: 1 where a render point uses a node
+        self._embed_pat.data[:] = 1.0
         self._B_nodes = sp.csr_matrix(B)  # (3n, d)
         self._o_nodes = np.asarray(sub.offset, float)  # (3n,)
         self.o_surf = Ek @ sub.offset  # (3k,)
@@ -109,6 +130,8 @@ class Simulator:
         self._Mh = (None, None)  # (h, M/h^2 + D/h)
         self._H_base = (None, None, None)  # (h, H_el, M/h^2 + D/h + K_spring + H_el)
         self._He = None  # (d, d) lagged elastic Hessian
+        self._schur = None  # (base Hessian, contact dofs, its block factors): _newton_step
+        self._free_pos = np.cumsum(self.free) - 1  # (d,) position of a free dof among them
         self.last_failure = ""  # why the last rejected attempt was rejected (diagnostics)
         self._n_substeps = 0
         self.reset()
@@ -291,6 +314,8 @@ class Simulator:
             if not any(self._may_reach(n, poses[n], lo, hi, use_fields) for n in self.collider_names):
                 return None
         xs = self.surface(q_pred)
+        nodes = self._nodes_cache[1]  # (n, 3) tet nodes at q_pred
+        on_nodes = cfg.field_points == "nodes" and cfg.field_linearised
         lo, hi = self._node_box(q_pred)  # holds the surface's box (cheaper than its min/max)
         frames = None
         stages, cands = [], []
@@ -308,7 +333,15 @@ class Simulator:
                 dd = xs - pose.t
                 r2 = np.einsum("ij,ij->i", dd, dd)
                 rn = col.radius + cfg.reach_margin  # phi < margin implies |z| < rn
-                live = r2 < reach * reach if fld is not None else np.zeros(len(xs), bool)
+                if fld is not None and on_nodes:
+                    # the field runs on the tet nodes within reach; the render points it can
+                    # displace are those whose embedding touches one of them
+                    dn = nodes - pose.t
+                    live_n = np.append(np.einsum("ij,ij->i", dn, dn) < reach * reach, False)
+                    node_idx = np.flatnonzero(live_n)
+                    live = (self._embed_pat @ live_n[:-1].astype(np.float64)) > 0
+                else:
+                    live = r2 < reach * reach if fld is not None else np.zeros(len(xs), bool)
                 n_live = int(np.count_nonzero(live))
                 pre = np.flatnonzero(~live & (r2 < rn * rn))
                 phi_pre = None
@@ -321,18 +354,24 @@ class Simulator:
                 if len(idx) == 0:
                     continue
                 # the field runs on the points inside its reach only (positions into idx)
-                fidx = None if fld is None or n_live == len(idx) else \
+                fidx = None if fld is None or n_live == len(idx) or on_nodes else \
                     np.flatnonzero(sph[idx])
             else:  # reference mode: every collider, every point, no taper
                 reach = np.inf
                 idx = np.arange(len(xs))
                 fidx = None
+                node_idx = np.arange(len(nodes))
             if fld is not None:
                 if frames is None:
                     frames = self.subspace.frames(self.q)
                 fld.prepare(frames, pose.R, pose.t)
             st = ColliderStage(name, col, pose, fld, reach, self._limit(fld), idx)
             st.fidx = fidx
+            if fld is not None and on_nodes:  # field at the nodes, carried by E (k, n)
+                st.nodes, st.xn = node_idx, nodes[node_idx]
+                st.Wn = self._node_weights(fld, node_idx)
+                st.E = (self._emb_idx[idx], self._emb_w[idx])
+                st.n_nodes = len(nodes)
             if fld is None and cfg.culling and phi_pre is not None:
                 st.phi = phi_pre[phi_pre < cfg.reach_margin]  # at x_s = x0 of every candidate
             stages.append(st)
@@ -341,7 +380,7 @@ class Simulator:
             return None
         active = cands[0] if len(cands) == 1 else np.unique(np.concatenate(cands))
         for st in stages:
-            if st.field is not None:
+            if st.field is not None and st.nodes is None:
                 st.W = self._weights_for(st.field)[st.cand if st.fidx is None else
                                                    st.cand[st.fidx]]
             st.cand = np.searchsorted(active, st.cand)
@@ -351,13 +390,27 @@ class Simulator:
                               hessian_rows=cfg.contact_hessian_rows, near=cfg.reach_margin,
                               col_max=self._col_max)
 
-    def _weights_for(self, fld) -> sp.csr_matrix:
-        """(k, H) csr render weights in the field runtime's dtype (cast once, cached)."""
+    def _weights_for(self, fld, nodes: bool = False) -> sp.csr_matrix:
+        """(k, H) csr render weights (nodes: (n, H) the subspace's node weights) in the field
+        runtime's dtype (cast once, cached)."""
         dt = np.dtype(getattr(fld, "dtype", np.float64))
-        W = self._W_cast.get(dt)
+        W = self._W_cast.get((dt, nodes))
         if W is None:
-            W = self._W_cast[dt] = self.W_surf.astype(dt)
+            W = self._W_cast[(dt, nodes)] = (self.subspace.weights if nodes else self.W_surf).astype(dt)
         return W
+
+    def _node_weights(self, fld, idx: np.ndarray):
+        """The subspace weights of nodes idx in the field runtime's dtype: padded rows
+        (idx (m, L), val (m, L)) where the runtime takes them, else csr rows."""
+        if not getattr(fld, "accepts_padded_weights", False):
+            return self._weights_for(fld, nodes=True)[idx]
+        dt = np.dtype(getattr(fld, "dtype", np.float64))
+        key = ("padded", dt)
+        Wp = self._W_cast.get(key)
+        if Wp is None:
+            Wi, Wv = _padded_rows(self.subspace.weights)
+            Wp = self._W_cast[key] = (Wi, Wv.astype(dt))
+        return Wp[0][idx], Wp[1][idx]
 
     def surface(self, q: np.ndarray) -> np.ndarray:
         """(k, 3) render surface x_s = E (B q + o) at state q, world [m]."""
@@ -441,15 +494,14 @@ class Simulator:
                 hb = self._H_base  # (M/h^2 + D/h + K_spring) + H_el, while both hold
                 if hb[0] != h or hb[1] is not self._He:  # holds H_el itself: no id reuse
                     hb = self._H_base = (h, self._He, Mh + self.K_spring + self._He)
-                H = hb[2].copy()
+                H = None  # the Hessian is hb[2] + the contact's on its dofs (see _newton_step)
             else:
                 Ee = self.elastic.energy(q)
             E += Ee
             if contact is not None:
                 if grad:
-                    Ec, gc, Hc = contact.energy(q, grad=True)
+                    Ec, gc, H = contact.energy(q, grad=True, compact=True)
                     g += gc
-                    H += Hc
                 else:
                     Ec = contact.energy(q)
                 E += Ec
@@ -460,18 +512,14 @@ class Simulator:
             self._n_substeps % every == 0 and self.point_basis_motion(self._q_He) > 1e-5)]
         self._n_substeps += 1
         it = 0
+        cur = None  # (E, g, H) at q when the line search's accepted trial already has them
         for it in range(1, cfg.newton_iterations + 1):
-            E, g, H = total(q, True)
+            E, g, H = total(q, True) if cur is None else cur
+            cur = None
             if not np.isfinite(E):
                 return None, contact, it
             gf = g if all_free else g[free]
-            Hf = H if all_free else H[np.ix_(free, free)]
-            try:
-                c = scipy.linalg.cho_factor(Hf, check_finite=False)
-                dx = -scipy.linalg.cho_solve(c, gf, check_finite=False)
-            except (np.linalg.LinAlgError, ValueError):
-                shift = 1e-8 * np.trace(Hf) / max(len(Hf), 1) + 1e-12
-                dx = -np.linalg.solve(Hf + shift * np.eye(len(Hf)), gf)
+            dx = self._newton_step(self._H_base[2], H, gf)
             dec = -gf @ dx
             if not np.isfinite(dec) or dec < 0:
                 return None, contact, it
@@ -484,13 +532,18 @@ class Simulator:
             motion = float(np.abs(self._probe.apply(dfull) - self._probe.off).max())
             alpha = min(1.0, cfg.max_newton_step / max(motion, 1e-300))
             accepted = False
+            # a trial before the last iteration is evaluated with its gradient and Hessian:
+            # accepted (the usual case, alpha = 1), they are the next iteration's
+            more = it < cfg.newton_iterations
             for _ in range(cfg.line_search_steps + 1):
                 qn = q.copy()
                 qn[free] += alpha * dx
-                En = total(qn, False)
+                res = total(qn, more)
+                En = res[0] if more else res
                 if np.isfinite(En) and En <= E - 1e-4 * alpha * dec:
                     q = qn
                     accepted = True
+                    cur = res if more else None
                     break
                 alpha *= 0.5
             if not accepted:
@@ -501,6 +554,66 @@ class Simulator:
         if not np.all(np.isfinite(q)):
             return None, contact, it
         return q, contact, it
+
+    def _newton_step(self, A: np.ndarray, Hc, gf: np.ndarray) -> np.ndarray:
+        """dx (free dofs) solving (A + H_c) dx = -g on the free dofs: A (d, d) the base
+        Hessian (held over substeps), H_c = None or (dofs U, H_UU) the contact's (zero off U).
+
+        Block elimination on U (the dofs of the points near a contact, ~1/3 of the hand's):
+        with V the other free dofs, S = A_UU - A_UV A_VV^-1 A_VU is factored once per (A,
+        U) and reused across Newton iterations and substeps; each iteration factors only
+        S + H_UU (|U| x |U|) -- the same solution as the dense Cholesky of A + H_c."""
+        free = self.free
+        if Hc is not None and len(Hc[0]):
+            U, HU = Hc
+            if not self._all_free:
+                keep = free[U]
+                U, HU = U[keep], HU[np.ix_(keep, keep)]
+                U = self._free_pos[U]
+        else:
+            U, HU = np.zeros(0, np.int64), np.zeros((0, 0))
+        try:
+            key = U.tobytes()
+            sc = self._schur
+            if sc is None or sc[0] is not A or sc[1] != key:
+                sc = self._schur = (A, key, self._schur_factor(A, U))
+            cA, cV, X, S, V = sc[2]
+            if len(U) == 0:
+                return -scipy.linalg.cho_solve(cA, gf, check_finite=False)
+            gU, gV = gf[U], gf[V]
+            yV = scipy.linalg.cho_solve(cV, gV, check_finite=False) if len(V) else gV
+            cS = scipy.linalg.cho_factor(S + HU, check_finite=False)
+            xU = scipy.linalg.cho_solve(cS, gU - X.T @ gV if len(V) else gU,
+                                        check_finite=False)
+            dx = np.empty_like(gf)
+            dx[U] = xU
+            if len(V):
+                dx[V] = yV - X @ xU
+            return -dx
+        except (np.linalg.LinAlgError, ValueError):
+            self._schur = None
+            Hf = A if self._all_free else A[np.ix_(free, free)]
+            Hf = Hf.copy()
+            if len(U):
+                Hf[np.ix_(U, U)] += HU
+            shift = 1e-8 * np.trace(Hf) / max(len(Hf), 1) + 1e-12
+            return -np.linalg.solve(Hf + shift * np.eye(len(Hf)), gf)
+
+    def _schur_factor(self, A: np.ndarray, U: np.ndarray):
+        """(chol of A_ff or None, chol of A_VV, X = A_VV^-1 A_VU, S = A_UU - A_VU^T X, V)
+        on the free dofs f for the contact dofs U (positions among the free dofs)."""
+        Af = A if self._all_free else A[np.ix_(self.free, self.free)]
+        if len(U) == 0:
+            return scipy.linalg.cho_factor(Af, check_finite=False), None, None, None, None
+        mask = np.ones(len(Af), bool)
+        mask[U] = False
+        V = np.flatnonzero(mask)
+        if len(V) == 0:
+            return None, None, None, Af[np.ix_(U, U)], V
+        cV = scipy.linalg.cho_factor(Af[np.ix_(V, V)], check_finite=False)
+        AVU = Af[np.ix_(V, U)]
+        X = scipy.linalg.cho_solve(cV, AVU, check_finite=False)
+        return None, cV, X, Af[np.ix_(U, U)] - AVU.T @ X, V
 
     # ---- diagnostics ----------------------------------------------------------------------
     def kinetic_energy(self) -> float:

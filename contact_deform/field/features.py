@@ -13,6 +13,32 @@ from dataclasses import dataclass
 import numpy as np
 
 
+FRAMES = ("collider", "translation")
+
+
+def field_frame(collider) -> str:
+    """The frame a collider's field is parameterised in: "collider" (the paper's T_c, Eq. 2),
+    or "translation" (the collider's origin with the world axes) for a collider whose shape
+    no rotation changes (a sphere). Its field then cannot depend on the collider's
+    orientation, so training needs one rotation and no run-time orientation is unseen
+    (our choice: model only what the scene needs). collider: a Collider, its ``params()``
+    (a sample set's meta "collider_params"), or None ("collider")."""
+    if collider is None:
+        return "collider"
+    shape = collider.get("shape") if isinstance(collider, dict) else \
+        collider.params().get("shape")
+    return "translation" if shape == "sphere" else "collider"
+
+
+def frame_rotation(R: np.ndarray, frame: str) -> np.ndarray:
+    """The field frame's rotation for a collider rotation R (identity in "translation")."""
+    if frame == "collider":
+        return np.asarray(R, np.float64)
+    if frame == "translation":
+        return np.eye(3)
+    raise ValueError(f"field frame must be one of {FRAMES}, found {frame!r}")
+
+
 def collider_points(x: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """(k, 3) z = R^T (x - t): world points x (k, 3) in the collider frame (Eq. 2)."""
     return (np.asarray(x) - t) @ R

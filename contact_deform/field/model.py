@@ -25,7 +25,7 @@ import torch
 from torch import nn
 
 from ..errors import ConfigError
-from .features import Normalisation, relative_frames, relative_frames_grad
+from .features import Normalisation, frame_rotation, relative_frames, relative_frames_grad
 
 FRAME = 1  # subspace handle kind with 12 dofs (point handles: 3); see subspace/base.py
 
@@ -117,6 +117,16 @@ def _dof_layout(kinds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return dof_h, dof_l
 
 
+def _as_csr(W, n_handles: int):
+    """W as given, or a csr (k, H) of padded rows (idx (k, L), val (k, L))."""
+    if not isinstance(W, tuple):
+        return W
+    Wi, Wv = W
+    k, L = Wi.shape
+    return sp.csr_matrix((Wv.ravel(), Wi.ravel(), np.arange(0, k * L + 1, L)),
+                         shape=(k, n_handles + 1))[:, :n_handles]
+
+
 @dataclass
 class _Cache:
     W: object = None  # (k, H) csr / dense point weights of the last evaluate
@@ -142,6 +152,10 @@ class FieldRuntime:
     reach (largest |z| of a near-contact training node [m]), max_displacement, meta.
     """
 
+    # evaluate also takes W as padded rows (idx (k, L) int, val (k, L) in ``dtype``; padding
+    # idx = n_handles, val 0): no scipy row slicing in the simulator's step
+    accepts_padded_weights = True
+
     def __init__(self, model: ContactField, dtype=np.float32, meta: dict | None = None):
         torch.set_num_threads(1)
         meta = meta or {}
@@ -153,6 +167,7 @@ class FieldRuntime:
         self.collider_name = meta.get("collider")
         self.reach = meta.get("reach")  # |z| beyond which training targets were ~0 [m]
         self.max_displacement = meta.get("max_displacement")  # largest training |r| [m]
+        self.frame = meta.get("frame", "collider")  # features.field_frame: its rotation
         self.dtype = dtype
         nrm = model.normalisation()
         g = {k: v.detach().cpu().double().numpy() for k, v in model.state_dict().items()}
@@ -175,6 +190,12 @@ class FieldRuntime:
     def n_handles(self) -> int:
         return self.config.n_handles
 
+    def field_rotation(self, R: np.ndarray) -> np.ndarray:
+        """The rotation of the frame this field is parameterised in, for collider rotation R:
+        R itself ("collider", Eq. 2), or the identity ("translation": a sphere's field, see
+        features.field_frame). Callers build z and u with it (z = (x - t) R_f, u = r R_f^T)."""
+        return frame_rotation(R, self.frame)
+
     # ---- per frame ---------------------------------------------------------------------
     def prepare(self, F: np.ndarray, R: np.ndarray, t: np.ndarray) -> None:
         """Per-frame handle projections P_h = A_h f_h (H, w0); f_h normalised T_c^-1 F_h."""
@@ -185,6 +206,7 @@ class FieldRuntime:
         if not self.config.sparse:  # dense ablation: the same sum for every point
             P = P.sum(axis=0, keepdims=True)
         self._P = P.astype(self.dtype)
+        self._Pz = np.vstack([self._P, np.zeros((1, P.shape[1]), self.dtype)])  # + padding row
         self._R, self._t = R, t
 
     # ---- per point ---------------------------------------------------------------------
@@ -194,7 +216,12 @@ class FieldRuntime:
             raise RuntimeError("FieldRuntime.evaluate before prepare()")
         z = np.asarray(z, self.dtype)
         a = z @ self._Wz + self._b1
-        if self.config.sparse:
+        if self.config.sparse and isinstance(W, tuple):  # padded rows (see padded_weights)
+            Wi, Wv = W
+            Pz = self._Pz
+            for col in range(Wi.shape[1]):  # sum_h w_h(X) A_h f_h, one gather per slot
+                a += Wv[:, col, None] * Pz[Wi[:, col]]
+        elif self.config.sparse:
             if W.dtype != self.dtype:  # pass W in the runtime's dtype to skip this cast
                 W = W.astype(self.dtype)
             a += W @ self._P  # sum_h w_h(X) A_h f_h: nnz(w(X)) x width per point
@@ -242,7 +269,7 @@ class FieldRuntime:
             g = (g @ Wl.T) * (1.0 - hp ** 2)
         gz = g @ self._Wz.T
         if self.config.sparse:
-            gP = np.asarray(self._cache.W.T @ g)  # (H, w0)
+            gP = np.asarray(_as_csr(self._cache.W, self.n_handles).T @ g)  # (H, w0)
         else:
             gP = np.broadcast_to(g.sum(axis=0), (self.n_handles, g.shape[1]))
         gfn = np.einsum("hfw,hw->hf", self._A, gP)
@@ -276,7 +303,7 @@ class FieldRuntime:
         Kq = full[dof_h, dof_l]  # (D, w0)
         JF = (J1 @ Kq.T).transpose(1, 0, 2)  # (k, 3, D)
         if self.config.sparse:
-            W = self._cache.W
+            W = _as_csr(self._cache.W, self.n_handles)
             Wd = W.toarray() if sp.issparse(W) else np.asarray(W)
             JF *= Wd[:, dof_h][:, None, :]
         return Jz + JF
@@ -284,7 +311,9 @@ class FieldRuntime:
     # ---- convenience -------------------------------------------------------------------
     def displacement(self, x_s: np.ndarray, W, F: np.ndarray, R: np.ndarray,
                      t: np.ndarray) -> np.ndarray:
-        """(k,3) world displacement u = R r(R^T (x_s - t)) for world points x_s (k,3)."""
+        """(k,3) world displacement u = R r(R^T (x_s - t)) for world points x_s (k,3)
+        (R: the field's frame, ``field_rotation``)."""
+        R = self.field_rotation(R)
         self.prepare(F, R, t)
         r, _ = self.evaluate((x_s - t) @ R, W)
         return r @ np.asarray(R).T

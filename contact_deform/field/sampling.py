@@ -144,10 +144,12 @@ def vertex_normals(nodes: np.ndarray, faces: np.ndarray, smoothing: int = 0) -> 
 
 
 def contact_region(nodes: np.ndarray, faces: np.ndarray, fixed_nodes=None,
-                   min_z_fraction: float = 0.0) -> np.ndarray:
+                   min_z_fraction: float = 0.0, box=None) -> np.ndarray:
     """(n,) bool mask of surface nodes allowed as contact locations: not Dirichlet
     nodes, and at least ``min_z_fraction`` of the object's height above its lowest
-    point (the jelly: its top and sides, not the fixed bottom and its rim)."""
+    point (the jelly: its top and sides, not the fixed bottom and its rim), and inside
+    ``box`` [[x0, y0, z0], [x1, y1, z1]] (rest frame [m]) when given: the part of the
+    object a scene's colliders touch (the hand: its palm), so only that is modelled."""
     mask = np.zeros(len(nodes), bool)
     mask[np.unique(faces)] = True
     if fixed_nodes is not None and len(fixed_nodes):
@@ -155,6 +157,12 @@ def contact_region(nodes: np.ndarray, faces: np.ndarray, fixed_nodes=None,
     if min_z_fraction > 0:
         z = nodes[:, 2]
         mask &= z >= z.min() + min_z_fraction * np.ptp(z) - 1e-12
+    if box is not None:
+        b = np.asarray(box, np.float64)
+        if b.shape != (2, 3) or not np.all(b[0] <= b[1]):
+            raise ConfigError(f"contact region box must be [[x0, y0, z0], [x1, y1, z1]] with "
+                              f"x0 <= x1 etc., found {box!r}")
+        mask &= np.all((nodes >= b[0]) & (nodes <= b[1]), axis=1)
     return mask
 
 

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from ..errors import DataError
-from .features import Normalisation, relative_frames
+from .features import Normalisation, frame_rotation, relative_frames
 from .model import ContactField, FieldConfig
 
 
@@ -31,7 +31,7 @@ class TrainConfig:
     edge_weight: float = 1.0  # weight of the surface-edge difference term (Sec. 4.1)
     edge_fraction: float = 0.25  # share of each batch spent on edge pairs
     near_threshold: float = 0.01  # |r| > this x the sample's max |r|: "near contact"
-    far_fraction: float = 0.1  # share of far (target ~ 0) nodes / edges kept per sample
+    far_fraction: float = 1.0  # share of far nodes / edges kept per sample (config/train.yaml)
     relative_weighting: bool = True  # weight each sample by 1 / its mean |r|^2 (the
     # evaluation's error is relative per sample: shallow contacts count as much as deep)
     val_fraction: float = 0.2  # share of configurations held out
@@ -42,6 +42,10 @@ class TrainConfig:
     # press deflects a whole part (a finger bends in the null space), which is global
     # deformation, not the local contact detail the field models. 0 keeps every sample.
     outlier_ratio: float = 0.0
+    # The field's reach (the radius about the collider origin beyond which the run time and
+    # the report set u = 0): the smallest radius holding this share of every training
+    # sample's sum |r|^2 (the largest over samples). 1.0: the farthest near-contact node.
+    reach_energy: float = 0.99
     seed: int = 0
     device: str = "auto"  # auto: cuda if available, else cpu
     progress: bool = True
@@ -84,15 +88,26 @@ class FieldData:
     edges_a: Points
     edges_b: Points
     groups: np.ndarray
-    reach: float  # largest |z| of a near-contact node [m] (the field's support)
+    reach: float  # the field's support [m] (TrainConfig.reach_energy)
     max_displacement: float = 0.0  # largest target |r| [m]
     n_samples: int = 0
     sample_weight: np.ndarray | None = None  # (S,) loss weight per sample, mean 1
 
 
-def build_data(samples, mesh, subspace, cfg: TrainConfig) -> FieldData:
+def energy_radius(dist: np.ndarray, energy: np.ndarray, share: float) -> float:
+    """The smallest radius whose ball (dist <= radius) holds ``share`` of sum(energy)."""
+    o = np.argsort(dist)
+    c = np.cumsum(energy[o])
+    if not c[-1] > 0:
+        return 0.0
+    k = int(np.searchsorted(c, share * c[-1]))
+    return float(dist[o][min(k, len(o) - 1)])
+
+
+def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider") -> FieldData:
     """Targets and inputs for every sample; far-from-contact points subsampled (kept in part
-    so the field learns zero there)."""
+    so the field learns zero there). frame: features.field_frame of the collider ("translation":
+    the stored collider-frame targets are turned back to world axes, R = I)."""
     rng = np.random.default_rng(cfg.seed)
     edges = surface_edges(mesh.faces)
     n = mesh.n_nodes
@@ -104,6 +119,10 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig) -> FieldData:
         if r.shape != (n, 3):
             raise DataError(f"sample {int(smp.get('index', s))}: r is {r.shape}, mesh has {n} nodes")
         q, R, t = smp["q"], np.asarray(smp["R"], np.float64), np.asarray(smp["t"], np.float64)
+        Rf = frame_rotation(R, frame)
+        if Rf is not R:  # targets r = R^T d -> Rf^T d
+            r = (r @ R.T) @ Rf
+            R = Rf
         z = (subspace.deform(q) - t) @ R  # Eq. 2
         rels.append(relative_frames(subspace.frames(q), R, t))  # Eq. 3
         cfgs.append(int(smp["config_index"]))
@@ -120,7 +139,8 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig) -> FieldData:
         ea.append((np.full(len(ek), s), ek[:, 0], z[ek[:, 0]], r[ek[:, 0]]))
         eb.append((np.full(len(ek), s), ek[:, 1], z[ek[:, 1]], r[ek[:, 1]]))
         if near.any():
-            reach_z.append(np.linalg.norm(z[near], axis=1).max())
+            reach_z.append(energy_radius(np.linalg.norm(z, axis=1), mag ** 2, cfg.reach_energy)
+                           if cfg.reach_energy < 1.0 else np.linalg.norm(z[near], axis=1).max())
     if not rels:
         raise DataError("no training samples")
 
@@ -237,7 +257,7 @@ def drop_outliers(samples, ratio: float, log=None):
 
 
 def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainConfig,
-                log=None) -> TrainResult:
+                log=None, frame: str = "collider") -> TrainResult:
     """Train a contact field on ``samples`` (a SampleSet or any sequence of sample dicts)."""
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
@@ -246,7 +266,7 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
     samples = drop_outliers(samples, cfg.outlier_ratio, log)
     if field_config.n_handles != subspace.n_handles:
         field_config = dataclasses.replace(field_config, n_handles=subspace.n_handles)
-    data = build_data(samples, mesh, subspace, cfg)
+    data = build_data(samples, mesh, subspace, cfg, frame)
     val_s = split_groups(data.groups, cfg.val_fraction, cfg.seed)
     tr_s = ~val_s
     trn = data.nodes.sid
@@ -309,6 +329,6 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
                "n_samples": data.n_samples, "n_train_samples": int(tr_s.sum()),
                "n_val_samples": int(val_s.sum()), "n_points": int(Ttr.n_nodes),
                "n_edges": int(Ttr.n_edges), "reach": data.reach,
-               "max_displacement": data.max_displacement, "device": str(dev),
+               "max_displacement": data.max_displacement, "device": str(dev), "frame": frame,
                "seconds": time.perf_counter() - t0}
     return TrainResult(model.cpu(), norm, history, metrics)
