@@ -11,7 +11,7 @@ export AMENT_PREFIX_PATH := $(abspath $(VENV))$(if $(AMENT_PREFIX_PATH),:$(AMENT
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 export MPLBACKEND ?= Agg
 
-.PHONY: demo test venv clean
+.PHONY: demo test venv clean models
 
 venv: $(STAMP)
 
@@ -27,6 +27,22 @@ test: $(STAMP)
 
 demo: $(STAMP)
 	$(PY) -m contact_deform.demo --out demo_out
+
+# The shipped fields (contact_deform/models/<scene>_<collider>.pt), from scratch: FEM samples
+# into data/full/ (resumable), then training. About 1.5 h on one core. Each .pt has its
+# commands beside it (.cmd.txt). GEN_<name> are the generator flags each model was made with.
+GEN_jelly_sphere := --scene jelly --collider sphere --configurations 5 --locations 24 --rotations 2 --depths 3
+GEN_jelly_star := --scene jelly --collider star --configurations 5 --locations 16 --rotations 2 --depths 3
+GEN_duck_sphere := --scene duck --collider sphere --configurations 8 --locations 10 --rotations 1 --depths 3
+GEN_duck_fingertip := --scene duck --collider fingertip --configurations 8 --locations 10 --rotations 1 --depths 3
+GEN_hand_cube := --scene hand --collider cube --configurations 1 --locations 40 --rotations 2 --depths 3
+GEN_hand_sphere := --scene hand --collider sphere --configurations 1 --locations 40 --rotations 1 --depths 3
+MODELS := jelly_sphere jelly_star duck_sphere duck_fingertip hand_cube hand_sphere
+
+models: $(STAMP)
+	$(foreach m,$(MODELS),$(VENV)/bin/contact-deform-generate $(GEN_$(m)) --out data/full/$(m) && \
+	  $(VENV)/bin/contact-deform-train --data data/full/$(m) --out contact_deform/models/$(m).pt --no-progress && \
+	  echo "contact-deform-generate $(GEN_$(m)) --out data/full/$(m)" >> contact_deform/models/$(m).pt.cmd.txt &&) true
 
 clean:
 	rm -rf build install log demo_out

@@ -79,6 +79,8 @@ class TimedField:
 
     def __init__(self, inner):
         self.inner = inner
+        if not callable(getattr(inner, "drdz_at", None)):
+            self.drdz_at = None  # the runtime has no cached-activation Jacobian
         self.reset()
 
     def reset(self) -> None:
@@ -100,6 +102,12 @@ class TimedField:
         self._add(t0, c0)
         self.points += len(z)
         self.calls += 1
+        return out
+
+    def drdz_at(self, rows):
+        t0, c0 = time.perf_counter(), time.thread_time()
+        out = self.inner.drdz_at(rows)
+        self._add(t0, c0)
         return out
 
     def __getattr__(self, name):  # reach, max_displacement, meta, ...

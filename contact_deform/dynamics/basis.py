@@ -35,8 +35,16 @@ class PointBasis:
         np.add.at(vals, (pt, a, slot[inv.ravel()]), C.data)
         return cls(cols, vals, np.asarray(offset, float).reshape(k, block), d)
 
-    def take(self, idx: np.ndarray) -> "PointBasis":
-        return PointBasis(self.cols[idx], self.vals[idx], self.off[idx], self.n_dof)
+    def take(self, idx: np.ndarray, trim: bool = False) -> "PointBasis":
+        """The rows idx; ``trim``: padded only to the longest of those rows (the padding
+        is at the end of each row), so fewer columns for every later product."""
+        if not trim:
+            return PointBasis(self.cols[idx], self.vals[idx], self.off[idx], self.n_dof)
+        counts = getattr(self, "_counts", None)
+        if counts is None:
+            counts = self._counts = (self.cols < self.n_dof).sum(axis=1)
+        L = max(int(counts[idx].max(initial=1)), 1)
+        return PointBasis(self.cols[idx, :L], self.vals[idx, :, :L], self.off[idx], self.n_dof)
 
     def apply(self, q: np.ndarray) -> np.ndarray:
         """(p, block) x = B q + o."""

@@ -20,8 +20,18 @@ Newton solve minimises is a fixed function of q and its gradient is exact.
 
 Cost (issue 6): the field runs only on points inside its reach (|z| < reach; the taper is
 zero beyond), the contact terms only on points within ``near`` of a collider surface, dr/dz
-only on those; the linearised map is composed with the basis once per substep, and each
-energy call evaluates only the rows that can penetrate (SDF 1-Lipschitz bound).
+only on those; each energy call evaluates only the rows that can penetrate (SDF 1-Lipschitz
+bound) and returns the Gauss-Newton Hessian on the near rows' dofs only (``compact``).
+
+With ``SimConfig.field_points = "nodes"`` (the default) the field runs at the tet nodes
+within reach (where its training targets live) instead of the render vertices, and is
+carried to them by the barycentric embedding E (render = E @ nodes):
+
+    u_s,i = sum_j E_ij s(|z_j|) R r(z_j),    dx_i/dx_s = I + sum_j E_ij du_j/dx_j
+
+(the taper s applied at the nodes, so u_s is smooth in space and in the collider pose: no
+seam). The Jacobian is the embedding of the nodes' Jacobians -- the linearised path's
+J0 -- and only the nodes the near rows use get dr/dz, from the first pass's activations.
 """
 from __future__ import annotations
 
@@ -83,6 +93,13 @@ class ColliderStage:
     E: tuple | None = None  # ((p, L) node indices, (p, L) weights) of cand: u_s = E u_nodes
     n_nodes: int = 0  # nodes in the mesh
     du: np.ndarray | None = None  # (p, 3) E u_n of cand (computed once)
+    pass1: tuple | None = None  # the first (no-Jacobian) field pass, reused for dr/dz
+    Rf: np.ndarray | None = None  # the field frame's rotation (None: the collider's, Eq. 2)
+
+    @property
+    def field_R(self) -> np.ndarray:
+        """The rotation the field is parameterised in: z = (x - t) R_f, u = r R_f^T."""
+        return self.pose.R if self.Rf is None else self.Rf
 
 
 class RadialField:
@@ -182,6 +199,9 @@ class SurfaceContact:
                  areas: np.ndarray, stages: list[ColliderStage], stiffness: float,
                  taper_width: float, linearised: bool = False, hessian_rows: int = 0,
                  near: float = 0.01, col_max: np.ndarray | None = None):
+        if not linearised and any(st.nodes is not None for st in stages):
+            raise ValueError("a field on the tet nodes (ColliderStage.nodes) needs the linearised "
+                             "path (it is evaluated at xs0 only); got linearised=False")
         self.active = active
         self.stages = stages
         self.taper_width = taper_width
@@ -223,7 +243,7 @@ class SurfaceContact:
                 self.J0n = Jn
         else:
             self.near = np.arange(len(active))
-        self.basis = point_basis.take(active[self.near])  # energy / gradient rows
+        self.basis = point_basis.take(active[self.near], trim=True)  # energy / gradient rows
         self._fast = None
         self.q0 = None  # the state at xs0 (set by the caller: enables the composed map)
         pos = -np.ones(len(active), np.int64)
@@ -284,7 +304,7 @@ class SurfaceContact:
                 pc = pos[cand]
                 sel = pc >= 0
                 cand, W = pc[sel], W[sel]
-            R, t = st.pose.R, st.pose.t
+            R, t = st.field_R, st.pose.t  # the field's frame (features.frame_rotation)
             zc = (xs[cand] - t) @ R  # (p, 3) collider frame
             dist = np.sqrt(np.einsum("ij,ij->i", zc, zc))
             s, ds = taper(dist, st.reach, self.taper_width)  # reach about the collider origin
@@ -340,10 +360,17 @@ class SurfaceContact:
             pc = pos[cand]
             sel = np.flatnonzero(pc >= 0)
             cand, du = pc[sel], du[sel]
-        x[cand] += du
+        whole = len(cand) == len(x)  # cand is sorted and unique: then it is every row
+        if whole:
+            x += du
+        else:
+            x[cand] += du
         if J is not None:
             _, dJ, nf = self._node_eval(st, sel, True)
-            J[cand] += dJ
+            if whole:
+                J += dJ
+            else:
+                J[cand] += dJ
         return nf
 
     def _node_eval(self, st: ColliderStage, sel: np.ndarray | None, grad: bool):
@@ -363,19 +390,34 @@ class SurfaceContact:
         zero = (np.zeros((p, 3)), np.zeros((p, 3, 3)) if grad else None, 0)
         if len(nodes) == 0 or p == 0:
             return zero
-        R, t = st.pose.R, st.pose.t
-        zc = (xn - t) @ R  # (m, 3) collider frame
-        dist = np.sqrt(np.einsum("ij,ij->i", zc, zc))
-        s, ds = taper(dist, st.reach, self.taper_width)
-        live = np.flatnonzero(s > 0)
-        if len(live) == 0:
-            return zero
-        if len(live) < len(nodes):
-            zc, dist, s, ds, nodes, Wn = zc[live], dist[live], s[live], ds[live], nodes[live], \
-                _rows(Wn, live)
-        r, drdz = st.field.evaluate(zc, Wn, grad=grad)
-        r = np.asarray(r, np.float64)
-        drdz = np.asarray(drdz, np.float64) if grad else None
+        R, t = st.field_R, st.pose.t  # the field's frame (features.frame_rotation)
+        p1 = st.pass1
+        fld = st.field
+        if grad and p1 is not None and p1[-1] is getattr(fld, "_cache", None):
+            # the rows' nodes were all in the first pass (a superset): reuse its forward
+            # pass, dr/dz from its cached activations (the runtime's ``drdz_at``)
+            n1, zc1, dist1, s1, ds1, r1, _ = p1
+            at = np.searchsorted(n1, nodes)
+            at = at[(at < len(n1)) & (n1[np.minimum(at, len(n1) - 1)] == nodes)]
+            if len(at) == 0:
+                return zero
+            nodes, zc, dist, s, ds, r = n1[at], zc1[at], dist1[at], s1[at], ds1[at], r1[at].copy()
+            drdz = np.asarray(fld.drdz_at(at), np.float64)
+        else:
+            zc = (xn - t) @ R  # (m, 3) collider frame
+            dist = np.sqrt(np.einsum("ij,ij->i", zc, zc))
+            s, ds = taper(dist, st.reach, self.taper_width)
+            live = np.flatnonzero(s > 0)
+            if len(live) == 0:
+                return zero
+            if len(live) < len(nodes):
+                zc, dist, s, ds, nodes, Wn = zc[live], dist[live], s[live], ds[live], \
+                    nodes[live], _rows(Wn, live)
+            r, drdz = fld.evaluate(zc, Wn, grad=grad)
+            r = np.asarray(r, np.float64)
+            drdz = np.asarray(drdz, np.float64) if grad else None
+            if not grad and sel is None and callable(getattr(fld, "drdz_at", None)):
+                st.pass1 = (nodes, zc, dist, s, ds, r.copy(), getattr(fld, "_cache", None))
         rn = np.sqrt(np.einsum("ij,ij->i", r, r))
         over = rn > st.limit
         if over.any():  # clamp implausible outputs (stability), exact Jacobian of the clamp
@@ -542,20 +584,23 @@ class SurfaceContact:
             rows = np.concatenate(hit_rows)
             nn, kk, gx = np.concatenate(hit_n), np.concatenate(hit_k), np.concatenate(hit_g)
         # g = sum over the hit rows of B_i^T J0_i^T g_x,i
-        if J0 is not None:
-            gx = np.einsum("pji,pj->pi", J0[rows], gx)
-        w = np.einsum("pal,pa->pl", vals[rows], gx)
+        J0r = J0[rows] if J0 is not None else None
+        if J0r is not None:
+            gx = np.einsum("pji,pj->pi", J0r, gx)
+        Vr = vals[rows]  # (p, 3, L) gathered once for the gradient and the Hessian
+        w = np.einsum("pal,pa->pl", Vr, gx)
         g = np.bincount(cols[rows].ravel(), weights=w.ravel(), minlength=d + 1)[:-1]
         if self.hessian_rows and len(rows) > self.hessian_rows:
             # an inexact Newton matrix: evenly strided rows, rescaled (the gradient stays exact)
             sel = np.linspace(0, len(rows) - 1, self.hessian_rows).astype(np.int64)
             kk = kk[sel] * (kk.sum() / kk[sel].sum())
-            rows, nn = rows[sel], nn[sel]
+            rows, nn, Vr = rows[sel], nn[sel], Vr[sel]
+            J0r = J0r[sel] if J0r is not None else None
         # Gauss-Newton rows sqrt(k a) n^T J0 B, one GEMM on the near rows' dofs U only
         m = nn * np.sqrt(kk)[:, None]
-        if J0 is not None:
-            m = np.einsum("pji,pj->pi", J0[rows], m)
-        gr = np.einsum("pal,pa->pl", vals[rows], m)  # (p, L)
+        if J0r is not None:
+            m = np.einsum("pji,pj->pi", J0r, m)
+        gr = np.einsum("pal,pa->pl", Vr, m)  # (p, L)
         U = self._U
         G = np.zeros((len(rows), len(U) + 1))
         G[np.arange(len(rows))[:, None], self._loc[rows]] = gr

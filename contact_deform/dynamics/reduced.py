@@ -188,6 +188,11 @@ class ReducedElastic:
             cc = pb.cols[es[0]]
             m = cc < d
             self._groups.append((es, cc[m], np.ascontiguousarray(pb.vals[es][:, :, m])))
+        # only where it pays: the dense GEMM's flops against the groups' (+ ~3e5 per group
+        # for its Python and scatter overhead); the small scenes keep the one GEMM
+        grouped = sum(9.0 * len(es) * len(cc) ** 2 + 3e5 for es, cc, _ in self._groups)
+        if grouped >= 9.0 * len(pb.cols) * d * d:
+            self._groups = None
 
     @classmethod
     def with_cubature(cls, mesh: TetMesh, material: Material, subspace: LinearSubspace,
@@ -239,6 +244,10 @@ class ReducedElastic:
         # H = sum_e G_e^T (w V dPdF)_e G_e, per group of elements with the same dofs
         Hw = H9 * self.wvol[:, None, None]
         d = self.G.shape[1]
+        if self._groups is None:  # one GEMM (dense: the subspace couples widely)
+            Gd = self.Gd
+            H = Gd.reshape(-1, d).T @ (Hw @ Gd).reshape(-1, d)
+            return float(self.wvol @ psi), g, H
         H = np.zeros((d, d))
         for es, cc, V in self._groups:
             n = len(cc)

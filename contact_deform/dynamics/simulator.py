@@ -14,7 +14,11 @@ Backward Euler as an energy minimisation over the free subspace dofs q (Martin e
   mass-weighted) and an optional tether of free handles to rest;
 - E_contact: penalty on x_s + u against every collider in reach (``contact.py``).
 
-Newton iterations on the dense (d x d) system with a backtracking (Armijo) line search.
+Newton iterations on the dense (d x d) system with a backtracking (Armijo) line search; a
+trial point is evaluated with its gradient and Hessian (accepted, they serve the next
+iteration), and the system is solved by block elimination on the contact's dofs
+(``_newton_step``: the base Hessian's Schur complement is factored once per base Hessian
+and contact dof set, each iteration factors only |U| x |U|).
 A frame whose result is non-finite or implausible is retried with more substeps, then
 without the learned fields, then held; the failed output is never returned as ok.
 """
@@ -364,13 +368,20 @@ class Simulator:
             if fld is not None:
                 if frames is None:
                     frames = self.subspace.frames(self.q)
-                fld.prepare(frames, pose.R, pose.t)
+                # the field's frame: the collider's (Eq. 2) or, for a rotation-free collider
+                # trained in the "translation" frame, the world axes (features.frame_rotation)
+                fr = getattr(fld, "field_rotation", None)
+                Rf = np.asarray(fr(pose.R), float) if callable(fr) else pose.R
+                fld.prepare(frames, Rf, pose.t)
             st = ColliderStage(name, col, pose, fld, reach, self._limit(fld), idx)
             st.fidx = fidx
+            if fld is not None:
+                st.Rf = Rf
             if fld is not None and on_nodes:  # field at the nodes, carried by E (k, n)
                 st.nodes, st.xn = node_idx, nodes[node_idx]
                 st.Wn = self._node_weights(fld, node_idx)
-                st.E = (self._emb_idx[idx], self._emb_w[idx])
+                st.E = (self._emb_idx, self._emb_w) if len(idx) == len(xs) else \
+                    (self._emb_idx[idx], self._emb_w[idx])  # every render point: no copy
                 st.n_nodes = len(nodes)
             if fld is None and cfg.culling and phi_pre is not None:
                 st.phi = phi_pre[phi_pre < cfg.reach_margin]  # at x_s = x0 of every candidate
@@ -384,7 +395,9 @@ class Simulator:
                 st.W = self._weights_for(st.field)[st.cand if st.fidx is None else
                                                    st.cand[st.fidx]]
             st.cand = np.searchsorted(active, st.cand)
-        return SurfaceContact(self.point_basis, active, xs[active], self.areas[active], stages,
+        every = len(active) == len(xs)  # a large reach (real fields): no gathers
+        return SurfaceContact(self.point_basis, active, xs if every else xs[active],
+                              self.areas if every else self.areas[active], stages,
                               cfg.contact_stiffness, cfg.taper_width,
                               linearised=cfg.field_linearised,
                               hessian_rows=cfg.contact_hessian_rows, near=cfg.reach_margin,
@@ -476,13 +489,15 @@ class Simulator:
         Mh = self._Mh[1]
         free = self.free
         all_free = self._all_free
+        springs = bool(self.K_spring.any())
 
         def total(q, grad):
             dq = q - q_pred
             dn = q - q_n
             ds = q - q_t
-            E = (0.5 / (h * h)) * dq @ self.M @ dq + (0.5 / h) * dn @ self.D @ dn \
-                - self.f_g @ q + 0.5 * ds @ self.K_spring @ ds
+            Mdq, Ddn = self.M @ dq, self.D @ dn  # reused by the gradient
+            Kds = self.K_spring @ ds if springs else np.zeros_like(ds)
+            E = (0.5 / (h * h)) * dq @ Mdq + (0.5 / h) * dn @ Ddn - self.f_g @ q + 0.5 * ds @ Kds
             if grad:
                 if refresh[0]:  # modified Newton: the elastic Hessian is lagged (see SimConfig)
                     Ee, ge, self._He = self.elastic.energy_gradient_hessian(q)
@@ -490,7 +505,7 @@ class Simulator:
                     refresh[0] = False
                 else:
                     Ee, ge = self.elastic.energy_gradient(q)
-                g = self.M @ dq / (h * h) + self.D @ dn / h - self.f_g + self.K_spring @ ds + ge
+                g = Mdq / (h * h) + Ddn / h - self.f_g + Kds + ge
                 hb = self._H_base  # (M/h^2 + D/h + K_spring) + H_el, while both hold
                 if hb[0] != h or hb[1] is not self._He:  # holds H_el itself: no id reuse
                     hb = self._H_base = (h, self._He, Mh + self.K_spring + self._He)
@@ -529,7 +544,10 @@ class Simulator:
             # max_newton_step, so the solve stays near the current minimum
             dfull = np.zeros_like(q)
             dfull[free] = dx
-            motion = float(np.abs(self._probe.apply(dfull) - self._probe.off).max())
+            # a cheap bound first (largest basis entry per dof): below the step, alpha = 1
+            motion = float(self._col_max @ np.abs(dfull))
+            if motion > cfg.max_newton_step:
+                motion = float(np.abs(self._probe.apply(dfull) - self._probe.off).max())
             alpha = min(1.0, cfg.max_newton_step / max(motion, 1e-300))
             accepted = False
             # a trial before the last iteration is evaluated with its gradient and Hessian:

@@ -117,6 +117,26 @@ def _dof_layout(kinds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return dof_h, dof_l
 
 
+try:  # scipy's csr kernel y += A x (private; a plain gather loop is the fallback)
+    from scipy.sparse._sparsetools import csr_matvecs as _csr_matvecs
+except ImportError:  # pragma: no cover
+    _csr_matvecs = None
+
+
+def _padded_matmul_add(Wi: np.ndarray, Wv: np.ndarray, P: np.ndarray, out: np.ndarray) -> None:
+    """out (k, w) += W P for W given as padded rows: indices Wi (k, L) into P (m, w)
+    (padding: a zero row of P), values Wv (k, L); out, Wv, P of one dtype, C-contiguous."""
+    k, L = Wi.shape
+    if (_csr_matvecs is not None and Wv.dtype == P.dtype == out.dtype and Wi.dtype == np.int64
+            and out.flags.c_contiguous and P.flags.c_contiguous):
+        ip = np.arange(0, k * L + 1, L, dtype=np.int64)
+        _csr_matvecs(k, P.shape[0], P.shape[1], ip, np.ascontiguousarray(Wi).ravel(),
+                     np.ascontiguousarray(Wv).ravel(), P.ravel(), out.ravel())
+        return
+    for col in range(L):
+        out += Wv[:, col, None] * P[Wi[:, col]]
+
+
 def _as_csr(W, n_handles: int):
     """W as given, or a csr (k, H) of padded rows (idx (k, L), val (k, L))."""
     if not isinstance(W, tuple):
@@ -217,10 +237,7 @@ class FieldRuntime:
         z = np.asarray(z, self.dtype)
         a = z @ self._Wz + self._b1
         if self.config.sparse and isinstance(W, tuple):  # padded rows (see padded_weights)
-            Wi, Wv = W
-            Pz = self._Pz
-            for col in range(Wi.shape[1]):  # sum_h w_h(X) A_h f_h, one gather per slot
-                a += Wv[:, col, None] * Pz[Wi[:, col]]
+            _padded_matmul_add(W[0], W[1], self._Pz, a)  # sum_h w_h(X) A_h f_h
         elif self.config.sparse:
             if W.dtype != self.dtype:  # pass W in the runtime's dtype to skip this cast
                 W = W.astype(self.dtype)
@@ -244,13 +261,24 @@ class FieldRuntime:
             drdz[sl] = self._drdz(self._back_to_first(sl))
         return r, drdz
 
+    def drdz_at(self, rows: np.ndarray) -> np.ndarray:
+        """(len(rows), 3, 3) dr/dz at positions ``rows`` of the last ``evaluate``'s points,
+        from its cached activations (no second forward pass)."""
+        rows = np.asarray(rows, np.int64)
+        out = np.empty((len(rows), 3, 3), self.dtype)
+        for i0 in range(0, len(rows), self.chunk):
+            sl = slice(i0, min(i0 + self.chunk, len(rows)))
+            out[sl] = self._drdz(self._back_to_first(rows[sl]))
+        return out
+
     def _drdz(self, J1: np.ndarray) -> np.ndarray:
         """(k,3,3) dr/dz from J1 (3,k,w0) = dr/da1 (one GEMM, no einsum)."""
         c, k, w = J1.shape
         return (J1.reshape(c * k, w) @ self._Wz.T).reshape(c, k, 3).transpose(1, 0, 2)
 
-    def _back_to_first(self, sl: slice = slice(None)) -> np.ndarray:
-        """(3, k, w0): d r_c / d a1 for each output c at the points ``sl`` of the last
+    def _back_to_first(self, sl=slice(None)) -> np.ndarray:
+        """(3, k, w0): d r_c / d a1 for each output c at the points ``sl`` (a slice or
+        positions) of the last
         evaluate (reverse mode over the 3 outputs: one (3k x w) GEMM per layer)."""
         hs = [h[sl] for h in self._cache.h]
         d = 1.0 - hs[-1] * hs[-1]

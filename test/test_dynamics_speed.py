@@ -1,0 +1,301 @@
+"""Issue 6 simulator speed-ups against their references: the field at the tet nodes carried
+by the embedding (``SimConfig.field_points``), the block-eliminated Newton solve, the grouped
+elastic Hessian, the field runtime's padded weights / cached dr/dz, and the closed-form box
+SDF. Never times anything."""
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import scipy.linalg
+import scipy.sparse as sp
+
+from contact_deform.colliders import Box, Sphere, _extruded_sdf
+from contact_deform.dynamics.contact import RadialField
+from contact_deform.dynamics.reduced import ReducedElastic
+from contact_deform.dynamics.simulator import SimConfig, Simulator
+from contact_deform.errors import ConfigError
+from contact_deform.fem.material import Material
+from contact_deform.geometry import Pose, axis_angle_to_matrix
+from contact_deform.mesh import RenderSurface, box_tet_mesh, boundary_surface
+from contact_deform.meshing import embed_surface
+from contact_deform.subspace.base import POINT, LinearSubspace
+
+
+def embedded_box_scene(shape=(4, 4, 3)):
+    """The 8-corner-handle block of test_dynamics with a render surface that is NOT the
+    tet nodes: the boundary triangles' vertices plus their centroids, embedded
+    barycentrically (so u_s = E u_nodes interpolates)."""
+    lo, hi = np.array([-0.04, -0.04, 0.0]), np.array([0.04, 0.04, 0.06])
+    mesh = box_tet_mesh(lo, hi, shape)
+    s = (mesh.nodes - lo) / (hi - lo)
+    corners = np.array([[i, j, k] for k in (0, 1) for j in (0, 1) for i in (0, 1)], float)
+    W = np.prod(np.where(corners[None], s[:, None], 1 - s[:, None]), axis=2)
+    sub = LinearSubspace(mesh.nodes, np.full(8, POINT), lo + corners * (hi - lo),
+                         sp.csr_matrix(W), fixed=corners[:, 2] == 0)
+    b = boundary_surface(mesh)
+    V0 = np.asarray(b.vertices)
+    F0 = np.asarray(b.faces)
+    cen = V0[F0].mean(axis=1)
+    c = len(V0) + np.arange(len(F0))
+    verts = np.concatenate([V0, cen])
+    faces = np.concatenate([np.stack([F0[:, 0], F0[:, 1], c], 1), np.stack([F0[:, 1], F0[:, 2], c], 1),
+                            np.stack([F0[:, 2], F0[:, 0], c], 1)])
+    surf = RenderSurface(verts, faces, embed_surface(mesh, verts))
+    scene = SimpleNamespace(name="box", mesh=mesh, surface=surf,
+                            material=Material(2e4, 0.4, 1000.0), subspace=sub, skeleton=None,
+                            colliders={"ball": Sphere(0.02)}, fixed_nodes=np.zeros(0, np.int64))
+    scene.render_weights = lambda: sp.csr_matrix(surf.embed @ sub.weights)
+    return scene
+
+
+def cfg(**kw):
+    base = dict(cubature_elements=0, field_linearised=True, contact_hessian_rows=0,
+                gravity=(0.0, 0.0, 0.0), newton_iterations=6, elastic_hessian_every=1,
+                contact_stiffness=2e6, reach=0.03, taper_width=0.008, reach_margin=0.02)
+    base.update(kw)
+    return SimConfig(**base)
+
+
+POSE = Pose(axis_angle_to_matrix([0.2, 0.1, 0.4]), [0.005, -0.004, 0.074])
+
+
+def _stage(points, fld, pose=POSE, q_noise=0.001):
+    sc = embedded_box_scene()
+    sim = Simulator(sc, {"ball": fld}, cfg(field_points=points))
+    sim.set_collider_pose("ball", pose)
+    q = sim.q + q_noise * np.random.default_rng(3).standard_normal(len(sim.q))
+    contact = sim._contact_stage(q, sim.poses, True)
+    assert contact is not None
+    contact.q0 = q.copy()
+    return sim, contact, q
+
+
+def test_field_points_setting_is_checked():
+    assert SimConfig().field_points == "nodes"
+    with pytest.raises(ConfigError, match="field_points"):
+        SimConfig(field_points="vertices")
+
+
+def test_node_field_is_the_embedded_nodal_field_and_its_jacobian():
+    fld = RadialField(amp=0.08, sigma=0.03, gain=0.5, reach=0.045)
+    sim, contact, q = _stage("nodes", fld)
+    st = contact.stages[0]
+    assert st.nodes is not None and contact.n_field_points == len(st.nodes) > 0
+    # reference: the field at every node with the taper, carried by the embedding
+    nodes = (sim._B_nodes @ q + sim._o_nodes).reshape(-1, 3)
+    pose = sim.poses["ball"]
+
+    def u_surface(shift):
+        z = (nodes + shift - pose.t) @ pose.R
+        from contact_deform.dynamics.contact import taper
+
+        s, _ = taper(np.linalg.norm(z, axis=1), 0.045, sim.config.taper_width)
+        fld.prepare(sim.subspace.frames(sim.q), pose.R, pose.t)
+        r, _ = fld.evaluate(z, sp.csr_matrix(sim.subspace.weights))
+        return sim._embed @ (s[:, None] * (r @ pose.R.T))
+
+    act = contact.active
+    np.testing.assert_allclose(contact.x0 - contact.xs0, u_surface(0.0)[act], atol=1e-12)
+    # d u_s / d x_s on the near rows = E du_n/dx_n: a rigid shift of every node shifts x_s
+    nr = act[contact.near]
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = 1e-6
+        fd = (u_surface(e) - u_surface(-e))[nr] / 2e-6
+        np.testing.assert_allclose((contact.J0n - np.eye(3))[:, :, k], fd, atol=1e-6)
+
+
+def test_node_mode_energy_gradient_fd_and_hessian_psd():
+    fld = RadialField(amp=0.08, sigma=0.03, gain=0.5)
+    sim, contact, q = _stage("nodes", fld)
+    E, g, H = contact.energy(q, grad=True)
+    assert E > 0
+    rng = np.random.default_rng(7)
+    for _ in range(3):
+        dq = rng.standard_normal(len(q)) * 1e-6
+        fd = (contact.energy(q + dq) - contact.energy(q - dq)) / 2
+        assert abs(fd - g @ dq) <= 1e-5 * abs(fd)
+    assert np.allclose(H, H.T) and np.linalg.eigvalsh(H).min() > -1e-8 * np.abs(H).max()
+    E2, g2, (U, HU) = contact.energy(q, grad=True, compact=True)
+    assert E2 == E and np.array_equal(g2, g)
+    np.testing.assert_array_equal(H[np.ix_(U, U)], HU)
+    mask = np.ones(len(q), bool)
+    mask[U] = False
+    assert not H[mask].any() and not H[:, mask].any()
+
+
+def test_node_taper_has_no_seam():
+    """u_s changes continuously (Lipschitz) as the collider moves out through the edge of
+    its reach: the largest change between poses shrinks with the pose step (a seam -- a
+    point dropped while its taper is not zero -- would not)."""
+    fld = RadialField(amp=0.08, sigma=0.03, gain=0.5, reach=0.04)
+    sim = Simulator(embedded_box_scene(), {"ball": fld}, cfg())
+    q = sim.q.copy()
+    k = len(sim.rest_vertices)
+
+    def u_at(zc):
+        sim.poses["ball"] = Pose(np.eye(3), [0.004, -0.003, zc])
+        contact = sim._contact_stage(q, sim.poses, True)
+        u = np.zeros((k, 3))
+        if contact is not None:
+            u[contact.active] = contact.x0 - contact.xs0
+        return u
+
+    def largest_jump(step):
+        zs = np.arange(0.090, 0.1025, step)
+        us = [u_at(z) for z in zs]
+        return max(float(np.abs(b - a).max()) for a, b in zip(us, us[1:])), us
+
+    coarse, us = largest_jump(5e-4)
+    fine, _ = largest_jump(5e-5)
+    assert np.abs(us[0]).max() > 1e-4  # in reach at the start
+    assert not us[-1].any()  # out of reach at the end: exactly zero
+    assert 0 < fine < 0.2 * coarse  # ~0.1 for a continuous field
+
+
+def test_node_and_surface_modes_agree_on_a_smooth_field():
+    """On a field that varies slowly over a tet both modes give nearly the same press."""
+    fld = RadialField(amp=0.05, sigma=0.05)
+    out = {}
+    for points in ("nodes", "surface"):
+        sim = Simulator(embedded_box_scene(), {"ball": fld}, cfg(field_points=points))
+        for i in range(12):
+            sim.set_collider_pose("ball", Pose(np.eye(3), [0.0, 0.0, 0.082 - 0.0006 * i]))
+            r = sim.step()
+            assert r.ok
+        out[points] = r
+    assert 0 < out["nodes"].field_points < out["surface"].field_points  # 30 nodes, 59 vertices
+    assert out["nodes"].contacts["ball"].active and out["surface"].contacts["ball"].active
+    # 0.38 mm of a ~1 mm displacement on this 2 cm tet lattice (interpolated vs evaluated)
+    assert np.abs(out["nodes"].vertices - out["surface"].vertices).max() < 5e-4
+
+
+@pytest.mark.parametrize("fixed", [False, True])
+def test_block_eliminated_newton_step_matches_dense_cholesky(fixed):
+    rng = np.random.default_rng(11)
+    d = 30
+    sc = embedded_box_scene()
+    sim = Simulator(sc, None, cfg())
+    sim.free = np.ones(d, bool)
+    if fixed:
+        sim.free[[1, 5, 6, 20]] = False
+    sim._all_free = bool(sim.free.all())
+    sim._free_pos = np.cumsum(sim.free) - 1
+    sim._schur = None
+    Q = rng.standard_normal((d, d))
+    A = Q @ Q.T + d * np.eye(d)
+    U = np.array([0, 1, 3, 7, 8, 9, 20, 25])
+    G = rng.standard_normal((5, len(U)))
+    HU = 1e3 * G.T @ G
+    H = A.copy()
+    H[np.ix_(U, U)] += HU
+    f = sim.free
+    g = rng.standard_normal(d)[f]
+    ref = -scipy.linalg.solve(H[np.ix_(f, f)], g)
+    for Hc in (None, (U, HU)):
+        dx = sim._newton_step(A, Hc, g)
+        want = ref if Hc is not None else -scipy.linalg.solve(A[np.ix_(f, f)], g)
+        np.testing.assert_allclose(dx, want, rtol=1e-9, atol=1e-12)
+    # the factors are reused while (A, U) hold, and refreshed for another A
+    k = sim._schur
+    sim._newton_step(A, (U, 2 * HU), g)
+    assert sim._schur is k
+    sim._newton_step(A + np.eye(d), (U, HU), g)
+    assert sim._schur is not k
+
+
+def test_grouped_elastic_hessian_matches_one_gemm():
+    sc = embedded_box_scene()
+    red = ReducedElastic(sc.mesh, sc.material, sc.subspace)
+    from contact_deform.dynamics.basis import PointBasis
+
+    pb = PointBasis.from_csr(red.G, red.f0, block=9)
+    groups = {}
+    for e in range(len(pb.cols)):
+        groups.setdefault(pb.cols[e].tobytes(), []).append(e)
+    q = sc.subspace.rest_state() + 0.002 * np.random.default_rng(2).standard_normal(sc.subspace.n_dof)
+    red._groups = None
+    _, _, H0 = red.energy_gradient_hessian(q)
+    d = red.G.shape[1]
+    red._groups = [(np.asarray(es), pb.cols[es[0]][pb.cols[es[0]] < d],
+                    np.ascontiguousarray(pb.vals[np.asarray(es)][:, :, pb.cols[es[0]] < d]))
+                   for es in groups.values()]
+    _, _, H1 = red.energy_gradient_hessian(q)
+    np.testing.assert_allclose(H1, H0, rtol=0, atol=1e-12 * np.abs(H0).max())
+
+
+def test_field_runtime_padded_weights_and_cached_drdz():
+    torch = pytest.importorskip("torch")
+    from contact_deform.field.model import ContactField, FieldConfig, FieldRuntime
+    from contact_deform.dynamics.simulator import _padded_rows
+
+    torch.manual_seed(0)
+    H = 6
+    net = ContactField(FieldConfig(n_handles=H, widths=(16, 16)))
+    rng = np.random.default_rng(1)
+    W = sp.random(40, H, density=0.4, format="csr", random_state=3)
+    F = np.tile(np.eye(3, 4), (H, 1, 1)) + 0.01 * rng.standard_normal((H, 3, 4))
+    z = rng.normal(scale=0.02, size=(40, 3))
+    for dt in (np.float64, np.float32):
+        rt = FieldRuntime(net, dtype=dt)
+        rt.prepare(F, np.eye(3), np.zeros(3))
+        r0, J0 = rt.evaluate(z, W.astype(dt), grad=True)
+        Wi, Wv = _padded_rows(W)
+        Wi[Wi == W.shape[1]] = H  # the runtime's padding row
+        r1, J1 = rt.evaluate(z, (Wi, Wv.astype(dt)), grad=True)
+        tol = 1e-12 if dt == np.float64 else 1e-6
+        np.testing.assert_allclose(r1, r0, atol=tol)
+        np.testing.assert_allclose(J1, J0, atol=tol)
+        rt.evaluate(z, (Wi, Wv.astype(dt)), grad=False)
+        rows = np.array([3, 0, 17, 39])
+        np.testing.assert_allclose(rt.drdz_at(rows), J0[rows], atol=tol)
+        gz, gF = rt.vjp(np.ones((40, 3)))  # the padded weights in the backward pass too
+        rt.evaluate(z, W.astype(dt), grad=False)
+        gz0, gF0 = rt.vjp(np.ones((40, 3)))
+        np.testing.assert_allclose(gF, gF0, atol=1e-5)
+
+
+def test_box_sdf_matches_the_extruded_reference():
+    rng = np.random.default_rng(4)
+    h = np.array([0.03, 0.02, 0.04])
+    p = rng.normal(scale=0.04, size=(5000, 3))
+    p[:20] = 0.0  # ties: the first axis of equals, as argmax
+    p[20:30] = [0.03, 0.0, 0.0]  # on the surface
+    box = Box(h)
+    s = np.where(p >= 0, 1.0, -1.0)
+    g0 = np.zeros((len(p), 3, 3))
+    g0[:, [0, 1, 2], [0, 1, 2]] = s
+    phi0, grad0 = _extruded_sdf(np.abs(p) - h, g0)
+    phi, grad = box.sdf(p)
+    np.testing.assert_allclose(phi, phi0, atol=1e-15)
+    np.testing.assert_allclose(grad, grad0, atol=1e-15)
+
+
+class _AxisField(RadialField):
+    """An anisotropic field r = e(z) (z * k): depends on the frame's orientation."""
+
+    frame_identity = False
+
+    def evaluate(self, z, W, grad=False):
+        k = np.array([1.0, 0.5, 0.2])
+        r, J = super().evaluate(z, W, grad)
+        return r * k, (J * k[None, :, None] if grad else None)
+
+    def field_rotation(self, R):
+        return np.eye(3) if self.frame_identity else np.asarray(R)
+
+
+@pytest.mark.parametrize("points", ["nodes", "surface"])
+def test_field_frame_rotation_is_used(points):
+    """A field in the "translation" frame (features.frame_rotation: world axes) gives the
+    same displacement whatever the collider's rotation; in the collider frame it does not."""
+    out = {}
+    for ident in (True, False):
+        fld = _AxisField(amp=0.08, sigma=0.03, reach=0.05)
+        fld.frame_identity = ident
+        u = []
+        for R in (np.eye(3), axis_angle_to_matrix([0.3, -0.2, 0.9])):
+            _, contact, _ = _stage(points, fld, Pose(R, [0.005, -0.004, 0.074]), q_noise=0.0)
+            u.append(contact.x0 - contact.xs0)
+        out[ident] = float(np.abs(u[1] - u[0]).max())
+    assert out[True] < 1e-15 and out[False] > 1e-5
