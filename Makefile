@@ -35,13 +35,15 @@ GEN_jelly_sphere := --scene jelly --collider sphere --configurations 5 --locatio
 GEN_jelly_star := --scene jelly --collider star --configurations 5 --locations 16 --rotations 2 --depths 3
 GEN_duck_sphere := --scene duck --collider sphere --configurations 8 --locations 10 --rotations 1 --depths 3
 GEN_duck_fingertip := --scene duck --collider fingertip --configurations 8 --locations 10 --rotations 1 --depths 3
+TRAIN_hand_cube := --outlier-ratio 3
 GEN_hand_cube := --scene hand --collider cube --configurations 1 --locations 40 --rotations 2 --depths 3
+TRAIN_hand_sphere := --outlier-ratio 3
 GEN_hand_sphere := --scene hand --collider sphere --configurations 1 --locations 40 --rotations 1 --depths 3
 MODELS := jelly_sphere jelly_star duck_sphere duck_fingertip hand_cube hand_sphere
 
 models: $(STAMP)
 	$(foreach m,$(MODELS),$(VENV)/bin/contact-deform-generate $(GEN_$(m)) --out data/full/$(m) && \
-	  $(VENV)/bin/contact-deform-train --data data/full/$(m) --out contact_deform/models/$(m).pt --no-progress && \
+	  $(VENV)/bin/contact-deform-train --data data/full/$(m) --out contact_deform/models/$(m).pt $(TRAIN_$(m)) --no-progress && \
 	  echo "contact-deform-generate $(GEN_$(m)) --out data/full/$(m)" >> contact_deform/models/$(m).pt.cmd.txt &&) true
 
 clean:

@@ -18,6 +18,9 @@ default:
   tether_frequency: 0.0     # [Hz] soft spring of every free handle to its rest (0 = off)
   field_linearised: true    # evaluate each field once per substep (with its Jacobian) and
                             # linearise it for the Newton iterations (false: every iterate)
+  field_points: nodes       # where the field runs: the tet nodes within reach, carried to the
+                            # render surface by its embedding (what it was trained on; 6x
+                            # fewer points on the hand), or "surface": every render vertex
   contact_hessian_rows: 256 # Gauss-Newton contact Hessian from at most this many contact
                             # rows (evenly strided, rescaled; the gradient stays exact; 0: all)
   culling: true             # skip colliders / points out of reach (false: evaluate everything)

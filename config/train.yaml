@@ -18,6 +18,7 @@ train:
   # scores every node, so every node is trained on.
   far_fraction: 1.0
   relative_weighting: true  # each sample weighted by 1 / its mean |r|^2 (the report's error is per sample)
+  weight_floor: 0.25    # ... capped at 1 / (0.25 x the median sample's rms |r|)^2 (grazing contacts)
   reach_energy: 0.99    # the field's reach: radius holding 99% of each sample's |r|^2 (max over samples)
   val_fraction: 0.2     # configurations held out for validation / early stopping
   patience: 30

@@ -145,7 +145,9 @@ def scene_fields(scene, collider: str, model_dir: Path) -> tuple[dict, str, dict
     from .paths import models_dir
 
     shipped = models_dir() / f"{scene.name}_{collider}.pt"
-    if shipped.exists():
+    # shipped fields are trained for the full scenes; another variant benches an untrained
+    # stand-in of the same size
+    if shipped.exists() and scene.variant == "full":
         paths, label = {collider: shipped}, "shipped"
     else:
         p = model_dir / f"untrained_{scene.name}_{scene.variant}_{collider}.pt"

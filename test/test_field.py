@@ -304,3 +304,20 @@ def test_reach_holds_the_stated_share_of_each_samples_energy():
     assert energy_radius(dist, e, 0.99) == 0.03
     assert energy_radius(dist[::-1], e[::-1], 0.5) == 0.01  # order does not matter
     assert energy_radius(dist, np.zeros(4), 0.99) == 0.0
+
+
+def test_relative_sample_weights_are_capped_for_grazing_contacts():
+    from contact_deform.field.train import TrainConfig, build_data
+
+    mesh, sub = toy_subspace()
+    q = sub.rest_state()
+    R, t = pose(1)
+    rng = np.random.default_rng(4)
+    base = rng.normal(size=(mesh.n_nodes, 3))
+    scales = [1e-3, 1e-3, 1e-3, 1e-5]  # the last: a grazing contact, 100x smaller
+    smp = [{"r": base * s, "q": q, "R": R, "t": t, "config_index": 0, "contact_node": i}
+           for i, s in enumerate(scales)]
+    w = build_data(smp, mesh, sub, TrainConfig(weight_floor=0.25)).sample_weight
+    assert w[3] / w[0] == pytest.approx(16.0, rel=1e-9)  # 1 / 0.25^2, not 1e4
+    w = build_data(smp, mesh, sub, TrainConfig(weight_floor=0.0)).sample_weight
+    assert w[3] / w[0] == pytest.approx(1e4, rel=1e-6)

@@ -34,6 +34,7 @@ class TrainConfig:
     far_fraction: float = 1.0  # share of far nodes / edges kept per sample (config/train.yaml)
     relative_weighting: bool = True  # weight each sample by 1 / its mean |r|^2 (the
     # evaluation's error is relative per sample: shallow contacts count as much as deep)
+    weight_floor: float = 0.25  # ... but not by more than 1 / (this x the median rms |r|)^2
     val_fraction: float = 0.2  # share of configurations held out
     patience: int = 30  # epochs without validation improvement before stopping
     max_steps_per_epoch: int = 100  # 0: full passes; caps the CPU cost on large sets
@@ -151,7 +152,12 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
     groups = cfgs if len(np.unique(cfgs)) > 1 else locs
     W = subspace.weights.toarray()
     msq = np.maximum(np.array(msq), 1e-12 * max(max(msq), 1e-30))
-    sw = 1.0 / msq if cfg.relative_weighting else np.ones(len(msq))
+    # a floor on the weight's denominator: a grazing contact (a cube's corner between nodes)
+    # moves the mesh 100x less than a typical sample; weighted by 1 / its mean |r|^2 alone,
+    # five such samples carried half of all the weight on the hand (measured) and training
+    # fitted nothing else
+    floor = (cfg.weight_floor * float(np.median(np.sqrt(msq)))) ** 2
+    sw = 1.0 / np.maximum(msq, floor) if cfg.relative_weighting else np.ones(len(msq))
     return FieldData(np.stack(rels), W, cat(nd), cat(ea), cat(eb), groups,
                      float(max(reach_z) if reach_z else 0.0), rmax, len(rels), sw / sw.mean())
 
