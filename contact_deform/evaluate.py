@@ -31,6 +31,8 @@ from .heldout import (HELDOUT_MODES, HELDOUT_TEXT, heldout_gaps, heldout_plan,  
                       heldout_settings, make_heldout, plan_tasks)  # (re-exported)
 
 METHODS = ("contact_centric", "object_space", "dense", "subspace_only", "full_fem")
+# a held-out sample whose FEM displacement stays below this everywhere had no contact [m]
+NO_CONTACT = 1e-6
 REQUIRED = ("relative_error_mean", "relative_error_p95", "max_error_mm", "ms_per_eval")
 
 
@@ -122,19 +124,26 @@ def score(fn, samples: list[dict], scene, collider, timed: bool = True) -> dict:
     if timed and samples:
         fn(samples[0])  # warm-up (allocations, first-call caches)
     rel, emax, pen, ms = [], [], [], []
+    none = 0
     for s in samples:
         t0 = time.perf_counter()
         xs, u = fn(s)
         ms.append((time.perf_counter() - t0) * 1e3)
         u_gt = np.asarray(s["r"], np.float64) @ np.asarray(s["R"]).T  # d = R r (world)
         e = np.linalg.norm(u - u_gt, axis=1)
-        rel.append(float(np.sqrt((e ** 2).sum()) / np.linalg.norm(u_gt)))
+        if float(np.abs(u_gt).max(initial=0.0)) > NO_CONTACT:
+            rel.append(float(np.sqrt((e ** 2).sum()) / np.linalg.norm(u_gt)))
+        else:  # the collider missed (a star's notch over the contact node): no relative error
+            none += 1
         emax.append(float(e.max()))
         phi, _ = collider.sdf_world(Pose(s["R"], s["t"]), (xs + u)[surf])
         pen.append(max(0.0, -float(phi.min())))
+    if not rel:
+        rel = [float("nan")]
     out = {"relative_error_mean": float(np.mean(rel)),
            "relative_error_p95": float(np.percentile(rel, 95)),
            "relative_error_median": float(np.median(rel)),
+           "samples_without_contact": none,
            "max_error_mm": float(np.max(emax) * 1e3),
            "penetration_mm": float(np.max(pen) * 1e3),
            "penetration_mm_mean": float(np.mean(pen) * 1e3)}

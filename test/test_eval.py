@@ -179,3 +179,26 @@ def test_seen_configurations_flags_repeats_of_training(pipeline):
     q_new = scene.subspace.rest_state() + 0.002 * np.random.default_rng(3).standard_normal(Qt.shape[1])
     held = {"configurations": [Qt[1].tolist(), q_new.tolist(), Qt[0].tolist()]}
     assert seen_configurations(scene, tp, held).tolist() == [True, False, True]
+
+
+def test_score_leaves_samples_without_contact_out_of_the_relative_error():
+    from types import SimpleNamespace
+
+    from contact_deform.colliders import Sphere
+    from contact_deform.evaluate import score
+
+    rng = np.random.default_rng(5)
+    xs = rng.normal(size=(20, 3))
+    gt = rng.normal(size=(20, 3)) * 1e-3
+    scene = SimpleNamespace(mesh=SimpleNamespace(surface_nodes=np.arange(20)))
+    far = np.array([10.0, 0.0, 0.0])  # the collider nowhere near the points
+    touched = {"r": gt, "R": np.eye(3), "t": far}
+    missed = {"r": np.zeros((20, 3)), "R": np.eye(3), "t": far}
+
+    def fn(s):
+        return xs, (0.5 * gt if s is touched else np.full((20, 3), 1e-4))
+
+    out = score(fn, [touched, missed], scene, Sphere(0.01), timed=False)
+    assert out["samples_without_contact"] == 1
+    assert out["relative_error_mean"] == pytest.approx(0.5, rel=1e-12)
+    assert out["max_error_mm"] == pytest.approx(1e3 * np.linalg.norm(0.5 * gt, axis=1).max())

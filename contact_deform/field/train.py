@@ -234,7 +234,7 @@ def evaluate_split(model: ContactField, T: _Tensors, edge_weight: float, chunk: 
         edge += float((((d - (T.ea[3][sel] - T.eb[3][sel])) ** 2).sum(1) * T.sw[T.ea[0][sel]]).sum())
     out = {"node_l2": node / max(T.n_nodes, 1), "edge_l2": edge / max(T.n_edges, 1)}
     out["total"] = out["node_l2"] + edge_weight * out["edge_l2"]
-    has = sr > 0
+    has = sr > 1e-12  # ||r|| > 1 um: samples where the collider touched (else no relative error)
     out["rel_l2"] = float(torch.sqrt(se.sum() / sr.sum())) if bool(has.any()) else float("nan")
     out["rel_mean"] = float(torch.sqrt(se[has] / sr[has]).mean()) if bool(has.any()) else float("nan")
     return out
