@@ -44,7 +44,10 @@ MODELS := jelly_sphere jelly_star duck_sphere duck_fingertip hand_cube hand_sphe
 models: $(STAMP)
 	$(foreach m,$(MODELS),$(VENV)/bin/contact-deform-generate $(GEN_$(m)) --out data/full/$(m) && \
 	  $(VENV)/bin/contact-deform-train --data data/full/$(m) --out contact_deform/models/$(m).pt $(TRAIN_$(m)) --no-progress && \
-	  echo "contact-deform-generate $(GEN_$(m)) --out data/full/$(m)" >> contact_deform/models/$(m).pt.cmd.txt &&) true
+	  { echo '# made by `make models` (Makefile), from the repository root; the data in data/full/ is not shipped'; \
+	    echo "contact-deform-generate $(GEN_$(m)) --out data/full/$(m)"; \
+	    cat contact_deform/models/$(m).pt.cmd.txt; } > contact_deform/models/$(m).cmd.tmp && \
+	  mv contact_deform/models/$(m).cmd.tmp contact_deform/models/$(m).pt.cmd.txt &&) true
 
 clean:
 	rm -rf build install log demo_out
