@@ -29,7 +29,7 @@ demo: $(STAMP)
 	$(PY) -m contact_deform.demo --out demo_out
 
 # The shipped fields (contact_deform/models/<scene>_<collider>.pt), from scratch: FEM samples
-# into data/full/ (resumable), then training. About 1.5 h on one core. Each .pt has its
+# into data/full/ (resumable), then training. About 3 h on one core (measured, shared machine). Each .pt has its
 # commands beside it (.cmd.txt). GEN_<name> are the generator flags each model was made with.
 GEN_jelly_sphere := --scene jelly --collider sphere --configurations 5 --locations 24 --rotations 2 --depths 3
 GEN_jelly_star := --scene jelly --collider star --configurations 5 --locations 16 --rotations 2 --depths 3
