@@ -179,6 +179,21 @@ def _clamp(du: np.ndarray, J: np.ndarray | None, limit: float):
     return du, J
 
 
+def _clamp_field(r: np.ndarray, drdz: np.ndarray | None, limit: float) -> None:
+    """In place: clamp implausible field outputs |r| to ``limit`` (stability), with the exact
+    Jacobian of the clamp applied to drdz (k, 3, 3) when given."""
+    rn = np.sqrt(np.einsum("ij,ij->i", r, r))
+    over = rn > limit
+    if not over.any():
+        return
+    sc = limit / rn[over]
+    rh = r[over] / rn[over, None]
+    if drdz is not None:
+        Pm = np.eye(3)[None] - rh[:, :, None] * rh[:, None, :]
+        drdz[over] = sc[:, None, None] * (Pm @ drdz[over])
+    r[over] = r[over] * sc[:, None]
+
+
 class SurfaceContact:
     """Contact energy on the active render points A (within some collider's reach), for one
     substep.
@@ -320,15 +335,7 @@ class SurfaceContact:
             drdz = np.asarray(drdz, np.float64) if grad else None
             live = slice(None)
             idx = cand
-            rn = np.linalg.norm(r, axis=1)
-            over = rn > st.limit
-            if over.any():  # clamp implausible outputs (stability), exact Jacobian of the clamp
-                sc = st.limit / rn[over]
-                rh = r[over] / rn[over, None]
-                if grad:
-                    Pm = np.eye(3)[None] - rh[:, :, None] * rh[:, None, :]
-                    drdz[over] = sc[:, None, None] * (Pm @ drdz[over])
-                r[over] = r[over] * sc[:, None]
+            _clamp_field(r, drdz, st.limit)
             sl = s[live]
             x[idx] += sl[:, None] * (r @ R.T)  # world; idx unique within one collider
             if grad:
@@ -418,15 +425,7 @@ class SurfaceContact:
             drdz = np.asarray(drdz, np.float64) if grad else None
             if not grad and sel is None and callable(getattr(fld, "drdz_at", None)):
                 st.pass1 = (nodes, zc, dist, s, ds, r.copy(), getattr(fld, "_cache", None))
-        rn = np.sqrt(np.einsum("ij,ij->i", r, r))
-        over = rn > st.limit
-        if over.any():  # clamp implausible outputs (stability), exact Jacobian of the clamp
-            sc = st.limit / rn[over]
-            rh = r[over] / rn[over, None]
-            if grad:
-                Pm = np.eye(3)[None] - rh[:, :, None] * rh[:, None, :]
-                drdz[over] = sc[:, None, None] * (Pm @ drdz[over])
-            r[over] = r[over] * sc[:, None]
+        _clamp_field(r, drdz, st.limit)
         rw = r @ R.T  # (m, 3) world
         m = len(nodes)
         # per node u (3) [| du/dx (9)], zero off the live nodes (and on the padding row n)
