@@ -5,6 +5,9 @@ default:
   substeps: 1               # backward-Euler substeps per frame
   newton_iterations: 4      # Newton iterations per substep (at most)
   newton_tolerance: 1.0e-10 # stop when the Newton decrement is below this [J]
+  newton_step_tolerance: 2.0e-5  # a Newton step moving no surface point further than this
+                            # [m] (upper bound) is taken without a line search and ends the
+                            # solve: the next would move ~20x less (0 = off)
   line_search_steps: 8      # backtracking halvings (Armijo)
   max_newton_step: 0.02     # trust region: largest surface motion of one Newton step [m]
   elastic_hessian_every: 4  # modified Newton: refresh the elastic Hessian every N substeps

@@ -136,10 +136,9 @@ def test_node_taper_has_no_seam():
     def u_at(zc):
         sim.poses["ball"] = Pose(np.eye(3), [0.004, -0.003, zc])
         contact = sim._contact_stage(q, sim.poses, True)
-        u = np.zeros((k, 3))
-        if contact is not None:
-            u[contact.active] = contact.x0 - contact.xs0
-        return u
+        if contact is None:
+            return np.zeros((k, 3))
+        return contact.u0_render()  # every render point (the field reaches beyond A)
 
     def largest_jump(step):
         zs = np.arange(0.090, 0.1025, step)
@@ -295,7 +294,12 @@ def test_field_frame_rotation_is_used(points):
         fld.frame_identity = ident
         u = []
         for R in (np.eye(3), axis_angle_to_matrix([0.3, -0.2, 0.9])):
-            _, contact, _ = _stage(points, fld, Pose(R, [0.005, -0.004, 0.074]), q_noise=0.0)
-            u.append(contact.x0 - contact.xs0)
+            sim, contact, _ = _stage(points, fld, Pose(R, [0.005, -0.004, 0.074]), q_noise=0.0)
+            if contact.embed_all is not None:  # nodes: every render point
+                u.append(contact.u0_render())
+            else:
+                v = np.zeros_like(sim.rest_vertices)
+                v[contact.active] = contact.x0 - contact.xs0
+                u.append(v)
         out[ident] = float(np.abs(u[1] - u[0]).max())
     assert out[True] < 1e-15 and out[False] > 1e-5

@@ -92,7 +92,13 @@ class ColliderStage:
     Wn: object = None  # (m, H) csr their subspace weights (the field's W(X))
     E: tuple | None = None  # ((p, L) node indices, (p, L) weights) of cand: u_s = E u_nodes
     n_nodes: int = 0  # nodes in the mesh
-    du: np.ndarray | None = None  # (p, 3) E u_n of cand (computed once)
+    Un: np.ndarray | None = None  # (n + 1, 3) world u at the nodes (first pass; 0 off them)
+    umax: float = 0.0  # the largest |u| at the nodes (first pass)
+    cpos: np.ndarray | None = None  # (|A|,) position in cand of each active row (-1: none)
+    n_evaluated: int = 0  # nodes the first pass evaluated
+    # positions into A of the contact candidates when they are not cand (a tet-node field
+    # displaces every active row, cand = all of A; None: cand)
+    contact_rows: np.ndarray | None = None
     pass1: tuple | None = None  # the first (no-Jacobian) field pass, reused for dr/dz
     Rf: np.ndarray | None = None  # the field frame's rotation (None: the collider's, Eq. 2)
 
@@ -194,6 +200,69 @@ def _clamp_field(r: np.ndarray, drdz: np.ndarray | None, limit: float) -> None:
     r[over] = r[over] * sc[:, None]
 
 
+def node_first_pass(st: ColliderStage, taper_width: float) -> int:
+    """The first (no-Jacobian) pass of a tet-node field: st.Un (n + 1, 3) its world
+    displacement s R r at every live node (zero elsewhere and on the padding row n),
+    st.umax its largest |u|; the pass is kept for dr/dz (``drdz_at``). Returns the nodes
+    evaluated."""
+    Un, m = _node_values(st, st.nodes, st.xn, st.Wn, False, taper_width, keep=True)
+    st.Un = Un
+    st.umax = float(np.sqrt(np.einsum("ij,ij->i", Un, Un).max(initial=0.0)))
+    st.n_evaluated = m
+    return m
+
+
+def _node_values(st: ColliderStage, nodes, xn, Wn, grad: bool, taper_width: float,
+                 keep: bool = False):
+    """(Un (n + 1, 3 | 12): per node u [| du/dx], zero off the live nodes; nodes evaluated)
+    for the field of stage st at ``nodes`` (positions xn, weights Wn); ``keep``: store the
+    pass in st.pass1 (for dr/dz from its activations)."""
+    n_all = st.n_nodes
+    R, t = st.field_R, st.pose.t  # the field's frame (features.frame_rotation)
+    p1 = st.pass1
+    fld = st.field
+    zero = (np.zeros((n_all + 1, 12 if grad else 3)), 0)
+    if len(nodes) == 0:
+        return zero
+    if grad and p1 is not None and p1[-1] is getattr(fld, "_cache", None):
+        # the rows' nodes were all in the first pass (a superset): reuse its forward
+        # pass, dr/dz from its cached activations (the runtime's ``drdz_at``)
+        n1, zc1, dist1, s1, ds1, r1, _ = p1
+        at = np.searchsorted(n1, nodes)
+        at = at[(at < len(n1)) & (n1[np.minimum(at, len(n1) - 1)] == nodes)]
+        if len(at) == 0:
+            return zero
+        nodes, zc, dist, s, ds, r = n1[at], zc1[at], dist1[at], s1[at], ds1[at], r1[at].copy()
+        drdz = np.asarray(fld.drdz_at(at), np.float64)
+    else:
+        zc = (xn - t) @ R  # (m, 3) collider frame
+        dist = np.sqrt(np.einsum("ij,ij->i", zc, zc))
+        s, ds = taper(dist, st.reach, taper_width)
+        live = np.flatnonzero(s > 0)
+        if len(live) == 0:
+            return zero
+        if len(live) < len(nodes):
+            zc, dist, s, ds, nodes, Wn = zc[live], dist[live], s[live], ds[live], \
+                nodes[live], _rows(Wn, live)
+        r, drdz = fld.evaluate(zc, Wn, grad=grad)
+        r = np.asarray(r, np.float64)
+        drdz = np.asarray(drdz, np.float64) if grad else None
+        if keep and not grad and callable(getattr(fld, "drdz_at", None)):
+            st.pass1 = (nodes, zc, dist, s, ds, r.copy(), getattr(fld, "_cache", None))
+    _clamp_field(r, drdz, st.limit)
+    rw = r @ R.T  # (m, 3) world
+    m = len(nodes)
+    Un = np.zeros((n_all + 1, 12 if grad else 3))
+    Un[nodes, :3] = s[:, None] * rw
+    if grad:  # R drdz R^T as two GEMMs, plus the taper's (R r) s' n^T
+        A = (drdz.reshape(-1, 3) @ R.T).reshape(m, 3, 3).transpose(1, 0, 2).reshape(3, -1)
+        Jr = (R @ A).reshape(3, m, 3).transpose(1, 0, 2)
+        nw = (zc / np.maximum(dist, 1e-12)[:, None]) @ R.T
+        Un[nodes, 3:] = (s[:, None, None] * Jr + (ds[:, None] * rw)[:, :, None] *
+                         nw[:, None, :]).reshape(m, 9)
+    return Un, m
+
+
 class SurfaceContact:
     """Contact energy on the active render points A (within some collider's reach), for one
     substep.
@@ -213,12 +282,16 @@ class SurfaceContact:
     def __init__(self, point_basis: PointBasis, active: np.ndarray, xs0: np.ndarray,
                  areas: np.ndarray, stages: list[ColliderStage], stiffness: float,
                  taper_width: float, linearised: bool = False, hessian_rows: int = 0,
-                 near: float = 0.01, col_max: np.ndarray | None = None):
+                 near: float = 0.01, col_max: np.ndarray | None = None,
+                 embed_all: tuple | None = None):
         if not linearised and any(st.nodes is not None for st in stages):
             raise ValueError("a field on the tet nodes (ColliderStage.nodes) needs the linearised "
                              "path (it is evaluated at xs0 only); got linearised=False")
         self.active = active
         self.stages = stages
+        # ((k, L) node indices, (k, L) weights): the embedding of every render point, when
+        # the tet-node fields displace points outside A too (``output``; None: they do not)
+        self.embed_all = embed_all
         self.taper_width = taper_width
         self.linearised = linearised
         self.hessian_rows = hessian_rows  # > 0: GN Hessian from at most this many rows
@@ -227,35 +300,52 @@ class SurfaceContact:
         self.limit = max(lims) if lims else np.inf  # |u| bound in the linearised path [m]
         self.n_field_points = 0
         self.xs0 = xs0
+        self._x0 = None  # (|A|, 3) x at xs0 (the ``x0`` property; computed when asked)
+        self._du_surf = None  # (|A|, 3) the render-point fields' part of u(xs0), if any
         if linearised:
-            # two passes: r at every live point (no Jacobian), then dr/dz only at the points
-            # near a collider surface -- the only ones in the contact energy. The others keep
-            # the constant displacement u(xs0) (J0 = I there; their motion within one
-            # substep times dr/dz is far below the output tolerance).
-            self.x0, _, _ = self._field_at(xs0, False)
+            # first pass, no Jacobian: u(xs0). A field on the tet nodes is evaluated at its
+            # live nodes only (st.Un) and carried to a render row when that row is needed;
+            # a field on the render points runs on every candidate (x0 over A)
+            if any(st.field is not None and st.nodes is None for st in stages):
+                self._du_surf = self._field_at(xs0, False, node_stages=False)[0] - xs0
+            for st in stages:
+                if st.field is not None and st.nodes is not None:
+                    self.n_field_points += node_first_pass(st, taper_width) if st.Un is None \
+                        else st.n_evaluated
+            # a bound on |u(xs0)| at any row (a sum of per-stage displacements)
+            ub = sum(st.umax for st in stages if st.nodes is not None and st.field is not None)
+            if self._du_surf is not None:
+                ub += float(np.sqrt(np.einsum("ij,ij->i", self._du_surf, self._du_surf)
+                                    .max(initial=0.0)))
+            # the contact terms run on the rows near a collider surface at x0 = x(xs0); the
+            # others keep the constant displacement u(xs0) (J0 = I there; their motion within
+            # one substep times dr/dz is far below the output tolerance)
             keep = np.zeros(len(active), bool)
             phis = []  # per stage: phi (p,) at x0 of its candidates
             for st in stages:
-                if st.phi is not None and st.field is None:  # x0 = x_s there: known already
+                cr = st.cand if st.contact_rows is None else st.contact_rows
+                if st.phi is not None and st.field is None and self._du_surf is None and \
+                        ub == 0.0:  # x0 = x_s there: known already
                     phi = st.phi
                 else:  # the SDF only where the bounding sphere allows phi < near
-                    xc = self.x0[st.cand]
-                    dc = xc - st.pose.t
-                    rb = st.collider.radius + near
+                    dc = xs0[cr] - st.pose.t
+                    rb = st.collider.radius + near + ub  # |x0 - xs0| <= ub
                     inb = np.flatnonzero(np.einsum("ij,ij->i", dc, dc) < rb * rb)
-                    phi = np.full(len(xc), np.inf)
+                    phi = np.full(len(cr), np.inf)
                     if len(inb):
-                        phi[inb] = st.collider.sdf_world(st.pose, xc[inb])[0]
-                keep[st.cand[phi < near]] = True
+                        rows = cr[inb]
+                        phi[inb] = st.collider.sdf_world(st.pose, xs0[rows] + self._du(rows))[0]
+                keep[cr[phi < near]] = True
                 phis.append(phi)
             self.near = np.flatnonzero(keep)
-            # J0 on the near rows only (I elsewhere: those keep the constant u(xs0))
-            self.J0n = np.broadcast_to(np.eye(3), (len(self.near), 3, 3)).copy()
-            if any(st.field is not None for st in stages) and len(self.near):
+            # x0 and J0 on the near rows (I elsewhere: those keep the constant u(xs0))
+            nr = self.near
+            self.J0n = np.broadcast_to(np.eye(3), (len(nr), 3, 3)).copy()
+            self.x0n = xs0[nr].copy()
+            if any(st.field is not None for st in stages) and len(nr):
                 nf = self.n_field_points
-                xn, Jn, _ = self._field_at(xs0, True, rows=self.near)
+                self.x0n, self.J0n, _ = self._field_at(xs0, True, rows=nr)
                 self.n_field_points = nf
-                self.J0n = Jn
         else:
             self.near = np.arange(len(active))
         self.basis = point_basis.take(active[self.near], trim=True)  # energy / gradient rows
@@ -266,7 +356,7 @@ class SurfaceContact:
         self.cand_near = []  # per stage: positions into near of its candidates
         self.phi0_near = []  # per stage: phi at x0 of those (-inf: unknown)
         for i, st in enumerate(stages):
-            pn = pos[st.cand]
+            pn = pos[st.cand if st.contact_rows is None else st.contact_rows]
             ok = pn >= 0
             self.cand_near.append(pn[ok])
             self.phi0_near.append(phis[i][ok] if linearised else np.full(int(ok.sum()), -np.inf))
@@ -279,28 +369,69 @@ class SurfaceContact:
         lookup[U] = np.arange(len(U))
         self._U, self._loc = U, lookup[self.basis.cols]
         if linearised:
-            # x = x0 + J0 (xs - xs0) on the near rows is affine in q: x = J0 xs + c with
-            # xs = B q + o (the padded basis rows; J0 applied per row, no composed copy).
-            # Valid while no |u| can exceed the clamp: |u| <= |du0| + |J0 - I|_F |xs - xs0|.
-            nr = self.near
-            J0n, xs0n = self.J0n, xs0[nr]
-            du0 = self.x0[nr] - xs0n
+            # x = x0 + J0 (x_s - xs0) on the near rows is affine in q: with x_s = B q + o,
+            # x = x0 + A (q - q0)_U, A_i = J0_i B_i on the near rows' dofs U only (dense:
+            # each energy call is then a few GEMVs). Valid while no |u| can exceed the
+            # clamp: |u| <= |du0| + |J0 - I|_F |xs - xs0|.
+            p, L = self._loc.shape
+            V = self.basis.vals  # (p, 3, L) on the padded dofs
             if any(st.field is not None for st in stages):
-                c = self.x0[nr] - np.einsum("pij,pj->pi", J0n, xs0n)
+                du0 = self.x0n - xs0[nr]
                 a = float(np.sqrt(np.einsum("ij,ij->i", du0, du0).max(initial=0.0)))
-                b = float(np.sqrt(((J0n - np.eye(3)) ** 2).sum(axis=(1, 2)).max(initial=0.0)))
-                J = J0n
+                b = float(np.sqrt(((self.J0n - np.eye(3)) ** 2).sum(axis=(1, 2)).max(initial=0.0)))
+                V = np.matmul(self.J0n, V)
             else:  # subspace only: x = x_s
-                c, a, b, J = None, 0.0, 0.0, None
-            self._fast = [J, c, a, b, col_max]
+                a, b = 0.0, 0.0
+            # scattered into (p, 3, |U| + 1): the last column takes the padding (zeros)
+            w = len(U) + 1
+            flat = (np.arange(0, 3 * p * w, w).reshape(p, 3, 1) + self._loc[:, None, :]).ravel()
+            Ad = np.zeros((p, 3, w))
+            Ad.ravel()[flat] = V.ravel()
+            self._fast = [Ad, None, a, b, col_max]
         self.x_last = None
         self.umax = 0.0
 
+    @property
+    def x0(self) -> np.ndarray:
+        """(|A|, 3) the displaced active points at xs0, x(xs0) (linearised path)."""
+        if self._x0 is None:
+            self._x0 = self.xs0 + self._du(None)
+        return self._x0
+
+    def _du(self, rows: np.ndarray | None) -> np.ndarray:
+        """(len(rows), 3) u(xs0) at rows of A (None: every row), from each stage's first
+        pass: the tet-node fields carried by the embedding, plus the render-point fields."""
+        n = len(self.active) if rows is None else len(rows)
+        du = np.zeros((n, 3)) if self._du_surf is None else \
+            (self._du_surf.copy() if rows is None else self._du_surf[rows])
+        for st in self.stages:
+            if st.field is None or st.nodes is None or st.umax == 0.0:
+                continue
+            Ei, Ew = st.E
+            if len(st.cand) == len(self.active):  # every row (sorted, unique)
+                if rows is not None:
+                    Ei, Ew = Ei[rows], Ew[rows]
+                du += _embed_apply(Ei, Ew, st.Un)
+                continue
+            if rows is None:
+                du[st.cand] += _embed_apply(Ei, Ew, st.Un)
+                continue
+            if st.cpos is None:
+                st.cpos = -np.ones(len(self.active), np.int64)
+                st.cpos[st.cand] = np.arange(len(st.cand))
+            pc = st.cpos[rows]
+            ok = np.flatnonzero(pc >= 0)
+            if len(ok):
+                du[ok] += _embed_apply(Ei[pc[ok]], Ew[pc[ok]], st.Un)
+        return du
+
     # ---- the displaced points ----------------------------------------------------------
-    def _field_at(self, xs: np.ndarray, grad: bool, rows: np.ndarray | None = None):
+    def _field_at(self, xs: np.ndarray, grad: bool, rows: np.ndarray | None = None,
+                  node_stages: bool = True):
         """x (|A|, 3) = xs + sum_c u_c, J (|A|, 3, 3) dx/dxs (None unless grad), max |u|,
         for xs (|A|, 3) at the active points (exact field evaluations). ``rows``: only
-        these positions of A (sorted; x and J then have len(rows) rows; xs stays (|A|, 3))."""
+        these positions of A (sorted; x and J then have len(rows) rows; xs stays (|A|, 3)).
+        ``node_stages`` False: the render-point fields only (the tet-node ones left out)."""
         if rows is not None:
             pos = -np.ones(len(xs), np.int64)
             pos[rows] = np.arange(len(rows))
@@ -312,7 +443,8 @@ class SurfaceContact:
             if st.field is None:
                 continue
             if st.nodes is not None:
-                nf += self._node_field(st, x, J, None if rows is None else pos)
+                if node_stages:
+                    nf += self._node_field(st, x, J, None if rows is None else pos)
                 continue
             cand, W = (st.cand, st.W) if st.fidx is None else (st.cand[st.fidx], st.W)
             if rows is not None:
@@ -357,26 +489,29 @@ class SurfaceContact:
         taper is applied at the nodes (smooth in space and time: no seam). ``pos``: (|A|,)
         position of each active point in the output rows (-1: not wanted), or None (all).
         The nodes are at their positions at xs0 (the linearised path evaluates there only):
-        u_n once for every candidate, du_n/dx_n only at the nodes the wanted rows use.
-        Returns the nodes evaluated."""
+        u_n from the first pass (``node_first_pass``), du_n/dx_n only at the nodes the wanted
+        rows use. Returns the nodes evaluated."""
         nf = 0
-        if st.du is None:
-            st.du, _, nf = self._node_eval(st, None, False)
-        cand, du, sel = st.cand, st.du, None
+        if st.Un is None:
+            nf = node_first_pass(st, self.taper_width)
+        cand, sel = st.cand, None
         if pos is not None:
             pc = pos[cand]
             sel = np.flatnonzero(pc >= 0)
-            cand, du = pc[sel], du[sel]
+            cand = pc[sel]
         whole = len(cand) == len(x)  # cand is sorted and unique: then it is every row
+        if J is not None:  # u and its Jacobian at these rows, from one embedding product
+            du, dJ, nf = self._node_eval(st, sel, True)
+        else:
+            Ei, Ew = st.E if sel is None else (st.E[0][sel], st.E[1][sel])
+            du, dJ = _embed_apply(Ei, Ew, st.Un), None
         if whole:
             x += du
+            if J is not None:
+                J += dJ
         else:
             x[cand] += du
-        if J is not None:
-            _, dJ, nf = self._node_eval(st, sel, True)
-            if whole:
-                J += dJ
-            else:
+            if J is not None:
                 J[cand] += dJ
         return nf
 
@@ -394,69 +529,30 @@ class SurfaceContact:
             keep = np.flatnonzero(used[nodes])
             if len(keep) < len(nodes):
                 nodes, xn, Wn = nodes[keep], xn[keep], _rows(Wn, keep)
-        zero = (np.zeros((p, 3)), np.zeros((p, 3, 3)) if grad else None, 0)
         if len(nodes) == 0 or p == 0:
-            return zero
-        R, t = st.field_R, st.pose.t  # the field's frame (features.frame_rotation)
-        p1 = st.pass1
-        fld = st.field
-        if grad and p1 is not None and p1[-1] is getattr(fld, "_cache", None):
-            # the rows' nodes were all in the first pass (a superset): reuse its forward
-            # pass, dr/dz from its cached activations (the runtime's ``drdz_at``)
-            n1, zc1, dist1, s1, ds1, r1, _ = p1
-            at = np.searchsorted(n1, nodes)
-            at = at[(at < len(n1)) & (n1[np.minimum(at, len(n1) - 1)] == nodes)]
-            if len(at) == 0:
-                return zero
-            nodes, zc, dist, s, ds, r = n1[at], zc1[at], dist1[at], s1[at], ds1[at], r1[at].copy()
-            drdz = np.asarray(fld.drdz_at(at), np.float64)
-        else:
-            zc = (xn - t) @ R  # (m, 3) collider frame
-            dist = np.sqrt(np.einsum("ij,ij->i", zc, zc))
-            s, ds = taper(dist, st.reach, self.taper_width)
-            live = np.flatnonzero(s > 0)
-            if len(live) == 0:
-                return zero
-            if len(live) < len(nodes):
-                zc, dist, s, ds, nodes, Wn = zc[live], dist[live], s[live], ds[live], \
-                    nodes[live], _rows(Wn, live)
-            r, drdz = fld.evaluate(zc, Wn, grad=grad)
-            r = np.asarray(r, np.float64)
-            drdz = np.asarray(drdz, np.float64) if grad else None
-            if not grad and sel is None and callable(getattr(fld, "drdz_at", None)):
-                st.pass1 = (nodes, zc, dist, s, ds, r.copy(), getattr(fld, "_cache", None))
-        _clamp_field(r, drdz, st.limit)
-        rw = r @ R.T  # (m, 3) world
-        m = len(nodes)
-        # per node u (3) [| du/dx (9)], zero off the live nodes (and on the padding row n)
-        Un = np.zeros((n_all + 1, 12 if grad else 3))
-        Un[nodes, :3] = s[:, None] * rw
-        if grad:  # R drdz R^T as two GEMMs, plus the taper's (R r) s' n^T
-            A = (drdz.reshape(-1, 3) @ R.T).reshape(m, 3, 3).transpose(1, 0, 2).reshape(3, -1)
-            Jr = (R @ A).reshape(3, m, 3).transpose(1, 0, 2)
-            nw = (zc / np.maximum(dist, 1e-12)[:, None]) @ R.T
-            Un[nodes, 3:] = (s[:, None, None] * Jr + (ds[:, None] * rw)[:, :, None] *
-                             nw[:, None, :]).reshape(m, 9)
+            return np.zeros((p, 3)), (np.zeros((p, 3, 3)) if grad else None), 0
+        Un, m = _node_values(st, nodes, xn, Wn, grad, self.taper_width)
         out = _embed_apply(Ei, Ew, Un)
         return out[:, :3], (out[:, 3:].reshape(p, 3, 3) if grad else None), m
 
     def _linear(self, xs: np.ndarray, rows, grad: bool):
         """Linearised x (and J) at rows of A for xs (len(rows), 3): rows = self.near (J0n),
         or slice(None) (all of A; J0 = I off the near rows)."""
+        nr = self.near
         if isinstance(rows, slice):
-            du = self.x0 - self.xs0
-            nr = self.near
+            du = self._du(None)  # u(xs0): constant off the near rows
             J = None
             if len(nr):
-                du[nr] += np.einsum("pij,pj->pi", self.J0n - np.eye(3), xs[nr] - self.xs0[nr])
+                du[nr] = (self.x0n - self.xs0[nr]) + np.einsum(
+                    "pij,pj->pi", self.J0n - np.eye(3), xs[nr] - self.xs0[nr])
             if grad:
                 J = np.broadcast_to(np.eye(3), (len(xs), 3, 3)).copy()
                 J[nr] = self.J0n
             du, J = _clamp(du, J, self.limit)
             return xs + du, J
         J0 = self.J0n
-        du = (self.x0[rows] - self.xs0[rows]) + np.einsum("pij,pj->pi", J0 - np.eye(3),
-                                                         xs - self.xs0[rows])
+        xs0n = self.xs0[nr]
+        du = (self.x0n - xs0n) + np.einsum("pij,pj->pi", J0 - np.eye(3), xs - xs0n)
         du, J = _clamp(du, J0 if grad else None, self.limit)
         return xs + du, J
 
@@ -470,6 +566,45 @@ class SurfaceContact:
         self.umax = float(np.sqrt(np.einsum("ij,ij->i", du, du).max(initial=0.0)))
         self.x_last = x
         return x
+
+    def _node_u(self) -> np.ndarray | None:
+        """(n + 1, 3) the sum of the tet-node fields' first-pass displacements, or None."""
+        Un = [st.Un for st in self.stages if st.field is not None and st.nodes is not None
+              and st.umax > 0.0]
+        return None if not Un else (Un[0] if len(Un) == 1 else sum(Un))
+
+    def u0_render(self) -> np.ndarray:
+        """(k, 3) u(xs0) at every render point (``embed_all``: the tet-node fields carried by
+        the embedding, clamped as in ``output``)."""
+        Ei, Ew = self.embed_all
+        Un = self._node_u()
+        if Un is None:
+            return np.zeros((len(Ei), 3))
+        du = _embed_apply(Ei, Ew, Un)
+        return _clamp(du, None, self.limit)[0]
+
+    def output(self, nodes: np.ndarray) -> np.ndarray:
+        """(k, 3) the displaced render surface at the solved state, from its tet nodes
+        (n + 1, 3) there (padding row zero): x = E (nodes + u_nodes) for every render point
+        (one product; u(xs0) is constant off the near rows), the active rows as ``final``.
+        Needs ``embed_all``; sets umax (the largest |u| over every render point)."""
+        Ei, Ew = self.embed_all
+        Un = self._node_u()
+        if Un is None:
+            xs, du = _embed_apply(Ei, Ew, nodes), None
+        else:
+            out = _embed_apply(Ei, Ew, np.hstack([nodes, Un]))
+            xs, du = out[:, :3], out[:, 3:]
+        xa = self.final(xs[self.active]) if len(self.active) else None
+        umax = self.umax
+        if du is not None:
+            du = _clamp(du, None, self.limit)[0]
+            umax = max(umax, float(np.sqrt(np.einsum("ij,ij->i", du, du).max(initial=0.0))))
+            xs += du
+        if xa is not None:
+            xs[self.active] = xa
+        self.umax = umax
+        return xs
 
     # ---- energy ----------------------------------------------------------------------
     def energy(self, q: np.ndarray, grad: bool = False, compact: bool = False):
@@ -541,12 +676,13 @@ class SurfaceContact:
         return E, g, (np.arange(d), self.basis.gram(rows, m[:, :, None]))
 
     def _energy_fast(self, q: np.ndarray, grad: bool, motion: float):
-        """``energy`` on the affine map x = J0 (B q + o) + c of the near rows (one einsum
-        over their padded basis rows, J0 per row). Only the rows that can penetrate go
-        through the SDF: |x - x0| <= motion and the SDF is 1-Lipschitz, so a row with
-        phi(x0) >= motion has phi(x) >= 0 (no energy, gradient or Hessian)."""
-        J0, c = self._fast[0], self._fast[1]
-        vals, cols = self.basis.vals, self.basis.cols
+        """``energy`` on the affine map x = x0 + A (q - q0)_U of the near rows (A dense on
+        their dofs U: one GEMV). Only the rows that can penetrate go through the SDF:
+        |x - x0| <= motion and the SDF is 1-Lipschitz, so a row with phi(x0) >= motion has
+        phi(x) >= 0 (no energy, gradient or Hessian)."""
+        A = self._fast[0]  # (p, 3, |U| + 1), the last column zero (padding)
+        U = self._U
+        w = len(U) + 1
         d = self.basis.n_dof
         x_all = None
         E = 0.0
@@ -556,10 +692,9 @@ class SurfaceContact:
             if len(sub) == 0:
                 continue
             if x_all is None:  # every near row at once (cheaper than gathering subsets)
-                qe = np.append(q, 0.0)
-                x_all = np.einsum("pal,pl->pa", vals, qe[cols]) + self.basis.off
-                if J0 is not None:
-                    x_all = np.einsum("pij,pj->pi", J0, x_all) + c
+                dq = np.zeros(w)
+                dq[:-1] = q[U] - self.q0[U]
+                x_all = self.x0n + (A.reshape(-1, w) @ dq).reshape(-1, 3)
             phi, n = st.collider.sdf_world(st.pose, x_all[sub])
             hit = phi < 0
             if not hit.any():
@@ -576,34 +711,24 @@ class SurfaceContact:
         if not grad:
             return E
         if not hit_rows:
-            return E, np.zeros(d), (self._U[:0], np.zeros((0, 0)))
+            return E, np.zeros(d), (U[:0], np.zeros((0, 0)))
         if len(hit_rows) == 1:
             rows, nn, kk, gx = hit_rows[0], hit_n[0], hit_k[0], hit_g[0]
         else:
             rows = np.concatenate(hit_rows)
             nn, kk, gx = np.concatenate(hit_n), np.concatenate(hit_k), np.concatenate(hit_g)
-        # g = sum over the hit rows of B_i^T J0_i^T g_x,i
-        J0r = J0[rows] if J0 is not None else None
-        if J0r is not None:
-            gx = np.einsum("pji,pj->pi", J0r, gx)
-        Vr = vals[rows]  # (p, 3, L) gathered once for the gradient and the Hessian
-        w = np.einsum("pal,pa->pl", Vr, gx)
-        g = np.bincount(cols[rows].ravel(), weights=w.ravel(), minlength=d + 1)[:-1]
+        # g = sum over the hit rows of A_i^T g_x,i
+        Ar = A[rows]  # (p, 3, |U| + 1), gathered once
+        g = np.zeros(d)
+        g[U] = (gx.ravel() @ Ar.reshape(-1, w))[:-1]
         if self.hessian_rows and len(rows) > self.hessian_rows:
             # an inexact Newton matrix: evenly strided rows, rescaled (the gradient stays exact)
             sel = np.linspace(0, len(rows) - 1, self.hessian_rows).astype(np.int64)
             kk = kk[sel] * (kk.sum() / kk[sel].sum())
-            rows, nn, Vr = rows[sel], nn[sel], Vr[sel]
-            J0r = J0r[sel] if J0r is not None else None
-        # Gauss-Newton rows sqrt(k a) n^T J0 B, one GEMM on the near rows' dofs U only
-        m = nn * np.sqrt(kk)[:, None]
-        if J0r is not None:
-            m = np.einsum("pji,pj->pi", J0r, m)
-        gr = np.einsum("pal,pa->pl", Vr, m)  # (p, L)
-        U = self._U
-        G = np.zeros((len(rows), len(U) + 1))
-        G[np.arange(len(rows))[:, None], self._loc[rows]] = gr
-        G = G[:, :-1]
+            nn, Ar = nn[sel], Ar[sel]
+        # Gauss-Newton rows sqrt(k a) n^T A_i, one GEMM on the near rows' dofs U only
+        m = nn * np.sqrt(kk)[:, None]  # (p, 3)
+        G = np.matmul(m[:, None, :], Ar)[:, 0, :-1]  # (p, |U|)
         return E, g, (U, G.T @ G)
 
     def report(self, names: list[str]) -> dict[str, ContactInfo]:

@@ -17,6 +17,9 @@ class SimConfig:
     substeps: int = 1
     newton_iterations: int = 4
     newton_tolerance: float = 1e-10
+    # a Newton step that moves no surface point further than this [m] (a cheap upper bound)
+    # is taken without a line search and ends the solve (0: off; the decrement test only)
+    newton_step_tolerance: float = 0.0
     line_search_steps: int = 8
     max_newton_step: float = 0.02
     elastic_hessian_every: int = 1
@@ -51,6 +54,7 @@ class SimConfig:
         checks = {
             "dt": self.dt > 0, "substeps": self.substeps >= 1,
             "newton_iterations": self.newton_iterations >= 1,
+            "newton_step_tolerance": 0 <= self.newton_step_tolerance < self.max_newton_step,
             "line_search_steps": self.line_search_steps >= 0,
             "contact_stiffness": self.contact_stiffness >= 0,
             "damping_mass": self.damping_mass >= 0, "damping_stiffness": self.damping_stiffness >= 0,

@@ -32,7 +32,8 @@ import scipy.sparse as sp
 
 from ..errors import ConfigError
 from ..geometry import Pose
-from .contact import ColliderStage, ContactInfo, PointBasis, RadialField, SurfaceContact
+from .contact import (ColliderStage, ContactInfo, PointBasis, RadialField, SurfaceContact,
+                      _embed_apply, node_first_pass)
 from .fields import load_fields
 from .reduced import ReducedElastic
 from .results import StepResult, _interp_pose, _vertex_areas
@@ -274,28 +275,37 @@ class Simulator:
                 return None
             self.v = (q_new - self.q) / h
             self.q = q_new
-        xs = self.surface(self.q)
         umax, nf = 0.0, 0
         contacts = {n: ContactInfo() for n in self.collider_names}
+        if contact is not None and contact.embed_all is not None:
+            # every render point from one embedding product: x = E (B q + o + u_nodes),
+            # the near rows linearised (SurfaceContact.output)
+            nodes = np.zeros((self.scene.mesh.n_nodes + 1, 3))
+            nodes[:-1] = (self._B_nodes @ self.q + self._o_nodes).reshape(-1, 3)
+            xs = contact.output(nodes)
+        else:
+            xs = self.surface(self.q)
+            if contact is not None:
+                xs[contact.active] = contact.final(xs[contact.active])
         if contact is not None:
-            xs[contact.active] = contact.final(xs[contact.active])
             umax, nf = contact.umax, contact.n_field_points
             contacts = contact.report(self.collider_names)
         # plausibility (Sec. 4 "stability is part of the method"); x_s is finite where q is
-        # (and moderate); the displaced points are checked directly
+        # (and moderate); the displacement is finite where its largest norm is
         finite = np.all(np.isfinite(self.v)) and np.all(np.isfinite(self.q)) and \
-            float(np.abs(self.q).max(initial=0.0)) < 1e100
-        if finite and contact is not None:
+            float(np.abs(self.q).max(initial=0.0)) < 1e100 and np.isfinite(umax)
+        if finite and contact is not None and contact.embed_all is None:
             finite = bool(np.all(np.isfinite(xs[contact.active])))
         if not finite:
             self.last_failure = "non-finite output"
             return None
-        allowed = cfg.max_vertex_step
-        if self.bone_dofs.any():  # motion toward the commanded pose is not implausible
-            goal = np.where(self.bone_dofs, self._start_q - self.q_target, 0.0)
-            allowed += float(np.abs(self._probe.apply(goal) - self._probe.off).max())
         # a cheap bound first: |B (q - q_out)|_inf + both frames' largest |u|
         bound = self.point_basis_motion_from(self._out_q, self.q) + self._out_u + umax
+        allowed = cfg.max_vertex_step
+        if bound > allowed and self.bone_dofs.any():
+            # motion toward the commanded pose is not implausible
+            goal = np.where(self.bone_dofs, self._start_q - self.q_target, 0.0)
+            allowed += float(np.abs(self._probe.apply(goal) - self._probe.off).max())
         moved = float(np.max(np.abs(xs - self.vertices))) if bound > allowed else 0.0
         if moved > allowed:
             self.last_failure = f"a vertex moved {moved:.4g} m in one frame (limit {allowed:.4g} m)"
@@ -317,9 +327,11 @@ class Simulator:
             lo, hi = lo - grow, hi + grow
             if not any(self._may_reach(n, poses[n], lo, hi, use_fields) for n in self.collider_names):
                 return None
+        on_nodes = cfg.field_points == "nodes" and cfg.field_linearised
+        if on_nodes and cfg.culling:
+            return self._contact_stage_nodes(q_pred, poses, use_fields)
         xs = self.surface(q_pred)
         nodes = self._nodes_cache[1]  # (n, 3) tet nodes at q_pred
-        on_nodes = cfg.field_points == "nodes" and cfg.field_linearised
         lo, hi = self._node_box(q_pred)  # holds the surface's box (cheaper than its min/max)
         frames = None
         stages, cands = [], []
@@ -337,15 +349,7 @@ class Simulator:
                 dd = xs - pose.t
                 r2 = np.einsum("ij,ij->i", dd, dd)
                 rn = col.radius + cfg.reach_margin  # phi < margin implies |z| < rn
-                if fld is not None and on_nodes:
-                    # the field runs on the tet nodes within reach; the render points it can
-                    # displace are those whose embedding touches one of them
-                    dn = nodes - pose.t
-                    live_n = np.append(np.einsum("ij,ij->i", dn, dn) < reach * reach, False)
-                    node_idx = np.flatnonzero(live_n)
-                    live = (self._embed_pat @ live_n[:-1].astype(np.float64)) > 0
-                else:
-                    live = r2 < reach * reach if fld is not None else np.zeros(len(xs), bool)
+                live = r2 < reach * reach if fld is not None else np.zeros(len(xs), bool)
                 n_live = int(np.count_nonzero(live))
                 pre = np.flatnonzero(~live & (r2 < rn * rn))
                 phi_pre = None
@@ -358,25 +362,16 @@ class Simulator:
                 if len(idx) == 0:
                     continue
                 # the field runs on the points inside its reach only (positions into idx)
-                fidx = None if fld is None or n_live == len(idx) or on_nodes else \
-                    np.flatnonzero(sph[idx])
+                fidx = None if fld is None or n_live == len(idx) else np.flatnonzero(sph[idx])
             else:  # reference mode: every collider, every point, no taper
                 reach = np.inf
                 idx = np.arange(len(xs))
                 fidx = None
                 node_idx = np.arange(len(nodes))
-            if fld is not None:
-                if frames is None:
-                    frames = self.subspace.frames(self.q)
-                # the field's frame: the collider's (Eq. 2) or, for a rotation-free collider
-                # trained in the "translation" frame, the world axes (features.frame_rotation)
-                fr = getattr(fld, "field_rotation", None)
-                Rf = np.asarray(fr(pose.R), float) if callable(fr) else pose.R
-                fld.prepare(frames, Rf, pose.t)
-            st = ColliderStage(name, col, pose, fld, reach, self._limit(fld), idx)
+            if fld is not None and frames is None:
+                frames = self.subspace.frames(self.q)
+            st = self._stage(name, fld, pose, reach, idx, frames)
             st.fidx = fidx
-            if fld is not None:
-                st.Rf = Rf
             if fld is not None and on_nodes:  # field at the nodes, carried by E (k, n)
                 st.nodes, st.xn = node_idx, nodes[node_idx]
                 st.Wn = self._node_weights(fld, node_idx)
@@ -402,6 +397,80 @@ class Simulator:
                               linearised=cfg.field_linearised,
                               hessian_rows=cfg.contact_hessian_rows, near=cfg.reach_margin,
                               col_max=self._col_max)
+
+    def _stage(self, name: str, fld, pose: Pose, reach: float, cand: np.ndarray,
+               frames) -> ColliderStage:
+        """The ColliderStage of collider ``name`` (its field prepared for this substep)."""
+        col = self.scene.colliders[name]
+        st = ColliderStage(name, col, pose, fld, reach, self._limit(fld), cand)
+        if fld is not None:
+            # the field's frame: the collider's (Eq. 2) or, for a rotation-free collider
+            # trained in the "translation" frame, the world axes (features.frame_rotation)
+            fr = getattr(fld, "field_rotation", None)
+            st.Rf = np.asarray(fr(pose.R), float) if callable(fr) else pose.R
+            fld.prepare(frames, st.Rf, pose.t)
+        return st
+
+    def _contact_stage_nodes(self, q_pred: np.ndarray, poses: dict, use_fields: bool):
+        """The default path (culling, fields at the tet nodes, linearised): SurfaceContact
+        on the render points that can touch a collider this substep, or None.
+
+        Each field runs once at its live tet nodes (|z| < reach); its displacement reaches
+        the render surface through the embedding, for every render point at output
+        (SurfaceContact.output) and for the contact rows here. The contact rows are found
+        from last frame's output: a render point is at most ``grow`` from it (the subspace
+        motion bound plus last frame's largest |u|), and this substep's fields move it at
+        most ``ub`` further, so only points within radius + margin + ub + grow of a
+        collider's centre can come within reach_margin of its surface."""
+        cfg = self.config
+        n = self.scene.mesh.n_nodes
+        nodes = np.zeros((n + 1, 3))  # + the padding row of the embedding (zero)
+        nodes[:-1] = (self._B_nodes @ q_pred + self._o_nodes).reshape(-1, 3)
+        lo, hi = nodes[:-1].min(axis=0), nodes[:-1].max(axis=0)
+        frames = None
+        stages = []
+        ub = 0.0  # bound on |u| from this substep's fields at any render point
+        for name in self.collider_names:
+            pose = poses[name]
+            fld = self.fields[name] if use_fields else None
+            reach, bound = self._reach(name, use_fields)
+            gap = np.maximum(np.maximum(lo - pose.t, pose.t - hi), 0.0)
+            if gap @ gap > bound * bound:  # the bounding sphere cannot reach the object's box
+                continue
+            if fld is not None and frames is None:
+                frames = self.subspace.frames(self.q)
+            st = self._stage(name, fld, pose, reach, np.zeros(0, np.int64), frames)
+            if fld is not None:
+                dn = nodes[:-1] - pose.t
+                idx = np.flatnonzero(np.einsum("ij,ij->i", dn, dn) < reach * reach)
+                st.nodes, st.xn, st.n_nodes = idx, nodes[idx], n
+                st.Wn = self._node_weights(fld, idx)
+                node_first_pass(st, cfg.taper_width)
+                ub += st.umax
+            stages.append(st)
+        if not stages:
+            return None
+        grow = np.sqrt(3.0) * float(self._col_max @ np.abs(q_pred - self._out_q)) + self._out_u
+        rows = []  # per stage: render indices of its contact candidates
+        for st in stages:
+            dv = self.vertices - st.pose.t
+            rc = st.collider.radius + cfg.reach_margin + ub + grow
+            rows.append(np.flatnonzero(np.einsum("ij,ij->i", dv, dv) < rc * rc))
+        if not any(len(r) for r in rows) and ub == 0.0:
+            return None  # nothing can touch, and no field displaces anything
+        active = rows[0] if len(rows) == 1 else np.unique(np.concatenate(rows))
+        Ei, Ew = self._emb_idx[active], self._emb_w[active]
+        xs0 = _embed_apply(Ei, Ew, nodes)  # (|A|, 3) x_s at q_pred
+        for st, r in zip(stages, rows):
+            pos = np.searchsorted(active, r)
+            if st.field is None:
+                st.cand = pos
+            else:  # the field displaces every row; its contact candidates are its own
+                st.cand, st.E, st.contact_rows = np.arange(len(active)), (Ei, Ew), pos
+        return SurfaceContact(self.point_basis, active, xs0, self.areas[active], stages,
+                              cfg.contact_stiffness, cfg.taper_width, linearised=True,
+                              hessian_rows=cfg.contact_hessian_rows, near=cfg.reach_margin,
+                              col_max=self._col_max, embed_all=(self._emb_idx, self._emb_w))
 
     def _weights_for(self, fld, nodes: bool = False) -> sp.csr_matrix:
         """(k, H) csr render weights (nodes: (n, H) the subspace's node weights) in the field
@@ -546,6 +615,13 @@ class Simulator:
             dfull[free] = dx
             # a cheap bound first (largest basis entry per dof): below the step, alpha = 1
             motion = float(self._col_max @ np.abs(dfull))
+            if motion <= cfg.newton_step_tolerance:
+                # converged to within the tolerance: the step is taken as it is (it is a
+                # descent direction, dec > 0, and moves nothing visibly), and the solve ends
+                # -- its trial energy would cost a whole iteration
+                q = q.copy()
+                q[free] += dx
+                break
             if motion > cfg.max_newton_step:
                 motion = float(np.abs(self._probe.apply(dfull) - self._probe.off).max())
             alpha = min(1.0, cfg.max_newton_step / max(motion, 1e-300))
