@@ -591,20 +591,23 @@ class SurfaceContact:
         Ei, Ew = self.embed_all
         Un = self._node_u()
         if Un is None:
-            xs, du = _embed_apply(Ei, Ew, nodes), None
+            x = _embed_apply(Ei, Ew, nodes)
+            xa = x[self.active]
         else:
-            out = _embed_apply(Ei, Ew, np.hstack([nodes, Un]))
-            xs, du = out[:, :3], out[:, 3:]
-        xa = self.final(xs[self.active]) if len(self.active) else None
-        umax = self.umax
-        if du is not None:
-            du = _clamp(du, None, self.limit)[0]
-            umax = max(umax, float(np.sqrt(np.einsum("ij,ij->i", du, du).max(initial=0.0))))
-            xs += du
-        if xa is not None:
-            xs[self.active] = xa
-        self.umax = umax
-        return xs
+            out = _embed_apply(Ei, Ew, np.hstack([nodes, Un]))  # (k, 6): x_s | u(xs0)
+            du = out[:, 3:]
+            umax = float(np.sqrt(np.einsum("ij,ij->i", du, du).max(initial=0.0)))
+            if umax > self.limit:  # (several fields overlapping) clamped as in final
+                du = _clamp(np.ascontiguousarray(du), None, self.limit)[0]
+                umax = self.limit
+            xa = out[self.active, :3]
+            x = out[:, :3] + du
+        self.umax = 0.0
+        if len(self.active):
+            x[self.active] = self.final(xa)
+        if Un is not None:
+            self.umax = max(self.umax, umax)
+        return x
 
     # ---- energy ----------------------------------------------------------------------
     def energy(self, q: np.ndarray, grad: bool = False, compact: bool = False):

@@ -282,6 +282,7 @@ class Simulator:
             # the near rows linearised (SurfaceContact.output)
             nodes = np.zeros((self.scene.mesh.n_nodes + 1, 3))
             nodes[:-1] = (self._B_nodes @ self.q + self._o_nodes).reshape(-1, 3)
+            self._nodes_cache = (self.q.copy(), nodes[:-1])  # the next step's first box
             xs = contact.output(nodes)
         else:
             xs = self.surface(self.q)
@@ -329,7 +330,7 @@ class Simulator:
                 return None
         on_nodes = cfg.field_points == "nodes" and cfg.field_linearised
         if on_nodes and cfg.culling:
-            return self._contact_stage_nodes(q_pred, poses, use_fields)
+            return self._contact_stage_nodes(q_pred, poses, use_fields, lo, hi)
         xs = self.surface(q_pred)
         nodes = self._nodes_cache[1]  # (n, 3) tet nodes at q_pred
         lo, hi = self._node_box(q_pred)  # holds the surface's box (cheaper than its min/max)
@@ -411,7 +412,8 @@ class Simulator:
             fld.prepare(frames, st.Rf, pose.t)
         return st
 
-    def _contact_stage_nodes(self, q_pred: np.ndarray, poses: dict, use_fields: bool):
+    def _contact_stage_nodes(self, q_pred: np.ndarray, poses: dict, use_fields: bool,
+                             lo: np.ndarray, hi: np.ndarray):
         """The default path (culling, fields at the tet nodes, linearised): SurfaceContact
         on the render points that can touch a collider this substep, or None.
 
@@ -421,12 +423,12 @@ class Simulator:
         from last frame's output: a render point is at most ``grow`` from it (the subspace
         motion bound plus last frame's largest |u|), and this substep's fields move it at
         most ``ub`` further, so only points within radius + margin + ub + grow of a
-        collider's centre can come within reach_margin of its surface."""
+        collider's centre can come within reach_margin of its surface. [lo, hi]: a box
+        holding the object this substep (the caller's grown one)."""
         cfg = self.config
         n = self.scene.mesh.n_nodes
         nodes = np.zeros((n + 1, 3))  # + the padding row of the embedding (zero)
         nodes[:-1] = (self._B_nodes @ q_pred + self._o_nodes).reshape(-1, 3)
-        lo, hi = nodes[:-1].min(axis=0), nodes[:-1].max(axis=0)
         frames = None
         stages = []
         ub = 0.0  # bound on |u| from this substep's fields at any render point
