@@ -24,6 +24,9 @@ default:
   field_points: nodes       # where the field runs: the tet nodes within reach, carried to the
                             # render surface by its embedding (what it was trained on; 6x
                             # fewer points on the hand), or "surface": every render vertex
+  field_fade: 0.004          # [m] a field fades in as its collider comes within this of the
+                            # object's (subspace) surface; further away it is off and not
+                            # evaluated: without contact its training targets are zero (0 = off)
   contact_hessian_rows: 256 # Gauss-Newton contact Hessian from at most this many contact
                             # rows (evenly strided, rescaled; the gradient stays exact; 0: all)
   culling: true             # skip colliders / points out of reach (false: evaluate everything)

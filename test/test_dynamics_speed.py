@@ -303,3 +303,52 @@ def test_field_frame_rotation_is_used(points):
                 u.append(v)
         out[ident] = float(np.abs(u[1] - u[0]).max())
     assert out[True] < 1e-15 and out[False] > 1e-5
+
+
+def test_field_fades_in_with_the_clearance_and_is_off_beyond_it():
+    """SimConfig.field_fade: u = smoothstep((fade - c) / fade) x the field's u, c the clearance
+    between the collider and the subspace surface; beyond fade the field is not evaluated."""
+    from contact_deform.dynamics.contact import taper
+
+    fld = RadialField(amp=0.08, sigma=0.03, gain=0.5, reach=0.045)
+    fade = 0.004
+    sc = embedded_box_scene()
+    faded = Simulator(sc, {"ball": fld}, cfg(field_fade=fade))
+    plain = Simulator(sc, {"ball": fld}, cfg())
+    q = faded.q.copy()
+    gains = []
+    for c in (0.006, 0.0035, 0.002, 0.0005, -0.002):
+        pose = Pose(np.eye(3), [0.004, -0.003, 0.06 + 0.02 + c])
+        for sim in (faded, plain):
+            sim.set_collider_pose("ball", pose)
+        a = faded._contact_stage(q, faded.poses, True)
+        b = plain._contact_stage(q, plain.poses, True)
+        clearance = sc.colliders["ball"].sdf_world(pose, faded.rest_vertices)[0].min()
+        g = float(taper(np.array([clearance]), fade, fade)[0][0])
+        gains.append(g)
+        ub = b.u0_render()
+        assert np.abs(ub).max() > 1e-3  # the plain field displaces the surface at every c
+        if g == 0.0:
+            assert a is None or (a.n_field_points == 0 and not np.any(a.u0_render()))
+            assert all(st.field is None for st in (a.stages if a is not None else []))
+        else:
+            np.testing.assert_allclose(a.u0_render(), g * ub, rtol=0, atol=1e-15)
+    assert gains[0] == 0.0 and gains[-1] == 1.0 and 0.0 < gains[1] < gains[2] < gains[3] < 1.0
+
+
+def test_faded_field_is_not_evaluated_while_the_collider_is_clear():
+    """A collider approaching from far: no field points are evaluated until it comes within
+    field_fade of the surface; then the field acts (and the step stays ok)."""
+    fld = RadialField(amp=0.05, sigma=0.03, reach=0.045)
+    sim = Simulator(embedded_box_scene(), {"ball": fld}, cfg(field_fade=0.003))
+    seen = []
+    for i in range(14):
+        c = 0.012 - 0.001 * i  # clearance of the undeformed top face [m]
+        sim.set_collider_pose("ball", Pose(np.eye(3), [0.004, -0.003, 0.08 + c]))
+        r = sim.step()
+        assert r.ok
+        seen.append((c, r.field_points, r.max_displacement))
+    for c, nf, umax in seen:
+        if c > 0.0035:  # clear by more than the fade (plus the surface's sag): off
+            assert nf == 0 and umax == 0.0
+    assert seen[-1][1] > 0 and seen[-1][2] > 1e-4  # pressing: the field acts

@@ -96,6 +96,7 @@ class ColliderStage:
     umax: float = 0.0  # the largest |u| at the nodes (first pass)
     cpos: np.ndarray | None = None  # (|A|,) position in cand of each active row (-1: none)
     n_evaluated: int = 0  # nodes the first pass evaluated
+    gain: float = 1.0  # the field's fade-in for this substep (SimConfig.field_fade), held
     # positions into A of the contact candidates when they are not cand (a tet-node field
     # displaces every active row, cand = all of A; None: cand)
     contact_rows: np.ndarray | None = None
@@ -252,6 +253,8 @@ def _node_values(st: ColliderStage, nodes, xn, Wn, grad: bool, taper_width: floa
     _clamp_field(r, drdz, st.limit)
     rw = r @ R.T  # (m, 3) world
     m = len(nodes)
+    if st.gain != 1.0:  # the fade-in (constant within the substep)
+        s, ds = st.gain * s, st.gain * ds
     Un = np.zeros((n_all + 1, 12 if grad else 3))
     Un[nodes, :3] = s[:, None] * rw
     if grad:  # R drdz R^T as two GEMMs, plus the taper's (R r) s' n^T

@@ -36,6 +36,10 @@ class SimConfig:
     # barycentric embedding (u_s = E u_nodes, dx/dx_s likewise), or "surface" -- at every
     # render vertex within reach. "nodes" needs field_linearised (else "surface" is used).
     field_points: str = "nodes"
+    # a field fades in over this clearance [m] between its collider and the object's
+    # subspace surface, and is not evaluated beyond it (its training targets are zero
+    # without contact); 0: always on within reach. The default (tet-node) path only.
+    field_fade: float = 0.0
     contact_hessian_rows: int = 256
     culling: bool = True
     reach: float = 0.02
@@ -60,6 +64,7 @@ class SimConfig:
             "damping_mass": self.damping_mass >= 0, "damping_stiffness": self.damping_stiffness >= 0,
             "reach": self.reach > 0, "taper_width": 0 < self.taper_width <= self.reach,
             "reach_margin": self.reach_margin >= 0, "max_vertex_step": self.max_vertex_step > 0,
+            "field_fade": self.field_fade >= 0,
             "recovery_substeps": self.recovery_substeps >= 1,
             "field_points": self.field_points in ("nodes", "surface"),
         }

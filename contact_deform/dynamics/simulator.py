@@ -33,7 +33,7 @@ import scipy.sparse as sp
 from ..errors import ConfigError
 from ..geometry import Pose
 from .contact import (ColliderStage, ContactInfo, PointBasis, RadialField, SurfaceContact,
-                      _embed_apply, node_first_pass)
+                      _embed_apply, node_first_pass, taper)
 from .fields import load_fields
 from .reduced import ReducedElastic
 from .results import StepResult, _interp_pose, _vertex_areas
@@ -430,8 +430,11 @@ class Simulator:
         nodes = np.zeros((n + 1, 3))  # + the padding row of the embedding (zero)
         nodes[:-1] = (self._B_nodes @ q_pred + self._o_nodes).reshape(-1, 3)
         frames = None
-        stages = []
+        stages, r2s = [], []
         ub = 0.0  # bound on |u| from this substep's fields at any render point
+        # how far a render point can be from last frame's output this substep
+        grow = np.sqrt(3.0) * float(self._col_max @ np.abs(q_pred - self._out_q)) + self._out_u
+        fade = cfg.field_fade
         for name in self.collider_names:
             pose = poses[name]
             fld = self.fields[name] if use_fields else None
@@ -439,10 +442,26 @@ class Simulator:
             gap = np.maximum(np.maximum(lo - pose.t, pose.t - hi), 0.0)
             if gap @ gap > bound * bound:  # the bounding sphere cannot reach the object's box
                 continue
+            col = self.scene.colliders[name]
+            dv = self.vertices - pose.t
+            r2 = np.einsum("ij,ij->i", dv, dv)  # (k,) squared distance of last frame's output
+            gain = 1.0
+            if fld is not None and fade > 0:
+                # the fade-in: the clearance c between the collider and the subspace surface
+                # (the training targets' depth is measured against it), held for the substep
+                near = np.flatnonzero(r2 < (col.radius + fade + grow) ** 2)
+                c = np.inf
+                if len(near):
+                    xn = _embed_apply(self._emb_idx[near], self._emb_w[near], nodes)
+                    c = float(col.sdf_world(pose, xn)[0].min())
+                gain = float(taper(np.array([c]), fade, fade)[0][0])  # 1 at c <= 0, 0 at fade
+                if gain == 0.0:
+                    fld = None  # clear of the object: no field this substep (not evaluated)
             if fld is not None and frames is None:
                 frames = self.subspace.frames(self.q)
             st = self._stage(name, fld, pose, reach, np.zeros(0, np.int64), frames)
             if fld is not None:
+                st.gain = gain
                 dn = nodes[:-1] - pose.t
                 idx = np.flatnonzero(np.einsum("ij,ij->i", dn, dn) < reach * reach)
                 st.nodes, st.xn, st.n_nodes = idx, nodes[idx], n
@@ -450,21 +469,21 @@ class Simulator:
                 node_first_pass(st, cfg.taper_width)
                 ub += st.umax
             stages.append(st)
+            r2s.append(r2)
         if not stages:
             return None
-        grow = np.sqrt(3.0) * float(self._col_max @ np.abs(q_pred - self._out_q)) + self._out_u
-        rows = []  # per stage: render indices of its contact candidates
-        for st in stages:
-            dv = self.vertices - st.pose.t
+        masks = []  # per stage: the render points that are its contact candidates
+        for st, r2 in zip(stages, r2s):
             rc = st.collider.radius + cfg.reach_margin + ub + grow
-            rows.append(np.flatnonzero(np.einsum("ij,ij->i", dv, dv) < rc * rc))
-        if not any(len(r) for r in rows) and ub == 0.0:
+            masks.append(r2 < rc * rc)
+        union = masks[0] if len(masks) == 1 else np.logical_or.reduce(masks)
+        active = np.flatnonzero(union)
+        if len(active) == 0 and ub == 0.0:
             return None  # nothing can touch, and no field displaces anything
-        active = rows[0] if len(rows) == 1 else np.unique(np.concatenate(rows))
         Ei, Ew = self._emb_idx[active], self._emb_w[active]
         xs0 = _embed_apply(Ei, Ew, nodes)  # (|A|, 3) x_s at q_pred
-        for st, r in zip(stages, rows):
-            pos = np.searchsorted(active, r)
+        for st, m in zip(stages, masks):
+            pos = np.flatnonzero(m[active])  # its candidates' positions in A
             if st.field is None:
                 st.cand = pos
             else:  # the field displaces every row; its contact candidates are its own
