@@ -391,7 +391,7 @@ class SurfaceContact:
             Ad = np.zeros((p, 3, w))
             Ad.ravel()[flat] = V.ravel()
             self._fast = [Ad, None, a, b, col_max]
-        self.x_last = None
+        self.x_near = None  # (|near|, 3) the near rows' x at the last ``final`` / ``output``
         self.umax = 0.0
 
     @property
@@ -567,7 +567,7 @@ class SurfaceContact:
             x = self._field_at(xs_active, False)[0]
         du = x - xs_active
         self.umax = float(np.sqrt(np.einsum("ij,ij->i", du, du).max(initial=0.0)))
-        self.x_last = x
+        self.x_near = x[self.near]
         return x
 
     def _node_u(self) -> np.ndarray | None:
@@ -589,27 +589,34 @@ class SurfaceContact:
     def output(self, nodes: np.ndarray) -> np.ndarray:
         """(k, 3) the displaced render surface at the solved state, from its tet nodes
         (n + 1, 3) there (padding row zero): x = E (nodes + u_nodes) for every render point
-        (one product; u(xs0) is constant off the near rows), the active rows as ``final``.
+        (one product; u(xs0) is constant off the near rows, linearised there as in ``final``).
         Needs ``embed_all``; sets umax (the largest |u| over every render point)."""
         Ei, Ew = self.embed_all
         Un = self._node_u()
         if Un is None:
             x = _embed_apply(Ei, Ew, nodes)
-            xa = x[self.active]
+            un2 = None
         else:
             out = _embed_apply(Ei, Ew, np.hstack([nodes, Un]))  # (k, 6): x_s | u(xs0)
             du = out[:, 3:]
-            umax = float(np.sqrt(np.einsum("ij,ij->i", du, du).max(initial=0.0)))
-            if umax > self.limit:  # (several fields overlapping) clamped as in final
+            un2 = np.einsum("ij,ij->i", du, du)
+            if un2.max(initial=0.0) > self.limit * self.limit:  # (overlapping fields)
                 du = _clamp(np.ascontiguousarray(du), None, self.limit)[0]
-                umax = self.limit
-            xa = out[self.active, :3]
+                un2 = np.einsum("ij,ij->i", du, du)
             x = out[:, :3] + du
-        self.umax = 0.0
-        if len(self.active):
-            x[self.active] = self.final(xa)
-        if Un is not None:
-            self.umax = max(self.umax, umax)
+        # the near rows: x = x0 + J0 (x_s - xs0), as in ``final``
+        rows = self.active[self.near]
+        if len(rows):
+            xs = _embed_apply(Ei[rows], Ew[rows], nodes)
+            xs0n = self.xs0[self.near]
+            dn = (self.x0n - xs0n) + np.einsum("pij,pj->pi", self.J0n - np.eye(3), xs - xs0n)
+            dn = _clamp(dn, None, self.limit)[0]
+            x[rows] = xs + dn
+            if un2 is None:
+                un2 = np.zeros(len(x))
+            un2[rows] = np.einsum("ij,ij->i", dn, dn)
+        self.umax = float(np.sqrt(un2.max(initial=0.0))) if un2 is not None else 0.0
+        self.x_near = x[rows]
         return x
 
     # ---- energy ----------------------------------------------------------------------
@@ -740,11 +747,10 @@ class SurfaceContact:
     def report(self, names: list[str]) -> dict[str, ContactInfo]:
         """Per-collider ContactInfo at the state of the last ``final``."""
         out = {n: ContactInfo() for n in names}
-        if self.x_last is None:
+        if self.x_near is None:
             return out
-        x = self.x_last
         for st, cn in zip(self.stages, self.cand_near):
-            xc = x[self.near[cn]]  # only points near a collider surface can touch it
+            xc = self.x_near[cn]  # only points near a collider surface can touch it
             if len(xc) == 0:
                 continue
             phi, n = st.collider.sdf_world(st.pose, xc)
