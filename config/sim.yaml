@@ -10,7 +10,7 @@ default:
                             # solve: the next would move ~20x less (0 = off)
   line_search_steps: 8      # backtracking halvings (Armijo)
   max_newton_step: 0.02     # trust region: largest surface motion of one Newton step [m]
-  elastic_hessian_every: 4  # modified Newton: refresh the elastic Hessian every N substeps
+  elastic_hessian_every: 8  # modified Newton: refresh the elastic Hessian every N substeps
                             # (and whenever the line search fails with a stale one)
   contact_stiffness: 2.0e+7  # penalty per unit area k [N/m^3]: E = k/2 sum_i a_i min(0, phi)^2
   damping_mass: 0.5         # Rayleigh alpha [1/s]

@@ -435,6 +435,7 @@ class Simulator:
         # how far a render point can be from last frame's output this substep
         grow = np.sqrt(3.0) * float(self._col_max @ np.abs(q_pred - self._out_q)) + self._out_u
         fade = cfg.field_fade
+        v2 = None  # |x|^2 of last frame's output (k,), for every collider's distances
         for name in self.collider_names:
             pose = poses[name]
             fld = self.fields[name] if use_fields else None
@@ -443,8 +444,12 @@ class Simulator:
             if gap @ gap > bound * bound:  # the bounding sphere cannot reach the object's box
                 continue
             col = self.scene.colliders[name]
-            dv = self.vertices - pose.t
-            r2 = np.einsum("ij,ij->i", dv, dv)  # (k,) squared distance of last frame's output
+            if v2 is None:
+                v2 = np.einsum("ij,ij->i", self.vertices, self.vertices)
+            # (k,) squared distance of last frame's output from the collider centre, as
+            # |x|^2 - 2 x.t + |t|^2 (one GEMV; its rounding, ~1e-16 |x|^2, is far below the
+            # margins it is compared with)
+            r2 = v2 - 2.0 * (self.vertices @ pose.t) + float(pose.t @ pose.t)
             gain = 1.0
             if fld is not None and fade > 0:
                 # the fade-in: the clearance c between the collider and the subspace surface
