@@ -32,6 +32,10 @@ default:
   culling: true             # skip colliders / points out of reach (false: evaluate everything)
   reach: 0.02               # field reach beyond the collider surface [m] (a field's own wins)
   reach_margin: 0.01        # extra margin for the per-step candidate points [m]
+  contact_margin: 0.003     # [m] the contact rows: points within this of a collider plus how
+                            # far the collider moved since the last substep, at most
+                            # reach_margin; a solve moving a candidate that far finds the rows
+                            # again (0 = reach_margin)
   taper_width: 0.006        # the field fades to zero over the last taper_width of reach [m]
   cubature_elements: 240    # elastic cubature tets (0 = every tet)
   cubature_poses: 8

@@ -352,3 +352,51 @@ def test_faded_field_is_not_evaluated_while_the_collider_is_clear():
         if c > 0.0035:  # clear by more than the fade (plus the surface's sag): off
             assert nf == 0 and umax == 0.0
     assert seen[-1][1] > 0 and seen[-1][2] > 1e-4  # pressing: the field acts
+
+
+def test_contact_rows_are_found_again_when_the_solve_moves_past_their_margin():
+    """SimConfig.contact_margin: with a margin far below the motion of a press, the solve
+    moves candidate points past it, the rows are found again at the solution (counted), and
+    the press agrees with the one on the full reach_margin rows to within the field's
+    linearisation (a few um; the re-solve linearises at the first solution). The ball is
+    placed at depth and held: the object keeps moving while the collider's sweep is zero.
+    candidate_motion is the exact largest motion of an active point."""
+    fld = RadialField(amp=0.02, sigma=0.03, reach=0.045)
+    sims = {m: Simulator(embedded_box_scene(), {"ball": fld}, cfg(contact_margin=m))
+            for m in (1e-6, 0.0)}
+    pose = Pose(np.eye(3), [0.004, -0.003, 0.077])
+    for i in range(10):
+        out = {}
+        for m, sim in sims.items():
+            sim.set_collider_pose("ball", pose)
+            out[m] = sim.step()
+            assert out[m].ok
+        assert np.abs(out[1e-6].vertices - out[0.0].vertices).max() < 1e-5
+    assert sims[1e-6].stats["contact_resolves"] >= 5 and sims[0.0].stats["contact_resolves"] == 0
+    assert out[0.0].contacts["ball"].active
+    sim = sims[0.0]
+    q = sim.q + 0.002 * np.random.default_rng(5).standard_normal(len(sim.q))
+    contact = sim._contact_stage(sim.q.copy(), sim.poses, True)
+    nodes = np.zeros((sim.scene.mesh.n_nodes + 1, 3))
+    nodes[:-1] = (sim._B_nodes @ q + sim._o_nodes).reshape(-1, 3)
+    ref = np.linalg.norm(sim.surface(q)[contact.active] - contact.xs0, axis=1).max()
+    assert contact.candidate_motion(nodes) == pytest.approx(ref, rel=1e-12)
+
+
+def test_contact_margin_grows_with_the_collider_sweep():
+    """A stage's margin is contact_margin plus how far the collider moved since the last
+    substep (|dt| + |dR|_F radius), at most reach_margin."""
+    sim = Simulator(embedded_box_scene(), {"ball": None}, cfg(contact_margin=0.002))
+    sim.set_collider_pose("ball", Pose(np.eye(3), [0.004, -0.003, 0.078]))
+    for sweep, want in ((0.0, 0.002), (0.005, 0.007), (0.5, 0.02)):
+        sim._sweep = {"ball": sweep}
+        contact = sim._contact_stage(sim.q.copy(), sim.poses, True)
+        assert contact.stages[0].margin == pytest.approx(want) and contact.margin_min == contact.stages[0].margin
+    # the sweep of a step: translation plus rotation times the collider's radius
+    sim.set_collider_pose("ball", Pose(np.eye(3), [0.004, -0.003, 0.078]))
+    sim.step()
+    R = axis_angle_to_matrix([0.0, 0.0, 0.1])
+    sim.set_collider_pose("ball", Pose(R, [0.004, -0.001, 0.078]))
+    sim.step()
+    want = 0.002 + np.linalg.norm(R - np.eye(3)) * 0.02
+    assert sim._sweep["ball"] == pytest.approx(want)

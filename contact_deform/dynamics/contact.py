@@ -97,6 +97,7 @@ class ColliderStage:
     cpos: np.ndarray | None = None  # (|A|,) position in cand of each active row (-1: none)
     n_evaluated: int = 0  # nodes the first pass evaluated
     gain: float = 1.0  # the field's fade-in for this substep (SimConfig.field_fade), held
+    margin: float | None = None  # its contact rows' distance margin [m] (None: ``near``)
     # positions into A of the contact candidates when they are not cand (a tet-node field
     # displaces every active row, cand = all of A; None: cand)
     contact_rows: np.ndarray | None = None
@@ -295,6 +296,10 @@ class SurfaceContact:
         # ((k, L) node indices, (k, L) weights): the embedding of every render point, when
         # the tet-node fields displace points outside A too (``output``; None: they do not)
         self.embed_all = embed_all
+        # the smallest per-stage margin where stages set one (the caller checks the solve's
+        # motion against it: ``candidate_motion``), else None
+        ms = [st.margin for st in stages if st.margin is not None]
+        self.margin_min = min(ms) if ms else None
         self.taper_width = taper_width
         self.linearised = linearised
         self.hessian_rows = hessian_rows  # > 0: GN Hessian from at most this many rows
@@ -327,18 +332,19 @@ class SurfaceContact:
             phis = []  # per stage: phi (p,) at x0 of its candidates
             for st in stages:
                 cr = st.cand if st.contact_rows is None else st.contact_rows
+                mg = near if st.margin is None else st.margin
                 if st.phi is not None and st.field is None and self._du_surf is None and \
                         ub == 0.0:  # x0 = x_s there: known already
                     phi = st.phi
-                else:  # the SDF only where the bounding sphere allows phi < near
+                else:  # the SDF only where the bounding sphere allows phi < margin
                     dc = xs0[cr] - st.pose.t
-                    rb = st.collider.radius + near + ub  # |x0 - xs0| <= ub
+                    rb = st.collider.radius + mg + ub  # |x0 - xs0| <= ub
                     inb = np.flatnonzero(np.einsum("ij,ij->i", dc, dc) < rb * rb)
                     phi = np.full(len(cr), np.inf)
                     if len(inb):
                         rows = cr[inb]
                         phi[inb] = st.collider.sdf_world(st.pose, xs0[rows] + self._du(rows))[0]
-                keep[cr[phi < near]] = True
+                keep[cr[phi < mg]] = True
                 phis.append(phi)
             self.near = np.flatnonzero(keep)
             # x0 and J0 on the near rows (I elsewhere: those keep the constant u(xs0))
@@ -569,6 +575,17 @@ class SurfaceContact:
         self.umax = float(np.sqrt(np.einsum("ij,ij->i", du, du).max(initial=0.0)))
         self.x_near = x[self.near]
         return x
+
+    def candidate_motion(self, nodes: np.ndarray) -> float:
+        """The largest distance [m] an active point's x_s moved from xs0, for the tet nodes
+        (n + 1, 3) at the solved state (padding row zero; needs ``embed_all``). Off the near
+        rows u is constant, so x moved exactly as far: a point that was further than its
+        margin from a collider cannot touch it unless this reaches the margin."""
+        if not len(self.active):
+            return 0.0
+        Ei, Ew = self.embed_all
+        d = _embed_apply(Ei[self.active], Ew[self.active], nodes) - self.xs0
+        return float(np.sqrt(np.einsum("ij,ij->i", d, d).max()))
 
     def _node_u(self) -> np.ndarray | None:
         """(n + 1, 3) the sum of the tet-node fields' first-pass displacements, or None."""

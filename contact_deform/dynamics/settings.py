@@ -44,6 +44,10 @@ class SimConfig:
     culling: bool = True
     reach: float = 0.02
     reach_margin: float = 0.01
+    # the contact rows of a substep: points within this [m] of a collider, plus how far the
+    # collider moved since the last substep, at most reach_margin; a solve that moves a
+    # candidate point that far finds them again (0: reach_margin)
+    contact_margin: float = 0.0
     taper_width: float = 0.006
     cubature_elements: int = 240
     cubature_poses: int = 8
@@ -64,7 +68,7 @@ class SimConfig:
             "damping_mass": self.damping_mass >= 0, "damping_stiffness": self.damping_stiffness >= 0,
             "reach": self.reach > 0, "taper_width": 0 < self.taper_width <= self.reach,
             "reach_margin": self.reach_margin >= 0, "max_vertex_step": self.max_vertex_step > 0,
-            "field_fade": self.field_fade >= 0,
+            "field_fade": self.field_fade >= 0, "contact_margin": self.contact_margin >= 0,
             "recovery_substeps": self.recovery_substeps >= 1,
             "field_points": self.field_points in ("nodes", "surface"),
         }

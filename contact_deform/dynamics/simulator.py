@@ -130,7 +130,11 @@ class Simulator:
         self._add_springs(cfg.bone_spring_frequency if not cfg.kinematic_bones else 0.0,
                           self.bone_dofs)
         self._add_springs(cfg.tether_frequency, ~self.bone_dofs & self.free)
-        self.stats = {"steps": 0, "recovered": 0, "fallback": 0, "failed": 0}  # cumulative
+        # cumulative; contact_resolves: substeps whose contact rows were found again because
+        # the solve moved a point as far as its margin (SimConfig.contact_margin)
+        self.stats = {"steps": 0, "recovered": 0, "fallback": 0, "failed": 0,
+                      "contact_resolves": 0}
+        self._sweep = {}  # collider -> its motion since the last substep (_advance)
         self._all_free = bool(self.free.all())
         self._Mh = (None, None)  # (h, M/h^2 + D/h)
         self._H_base = (None, None, None)  # (h, H_el, M/h^2 + D/h + K_spring + H_el)
@@ -265,7 +269,12 @@ class Simulator:
         contact = None
         for s in range(1, n_sub + 1):
             frac = s / n_sub
+            prev = poses if s > 1 else self._prev_poses
             poses = {n: _interp_pose(self._prev_poses[n], self.poses[n], frac) for n in self.poses}
+            # how far any point of each collider moved since the last substep (a bound:
+            # |dt| + |dR|_F radius); the contact rows' margin grows by it
+            self._sweep = {n: float(np.linalg.norm(poses[n].t - prev[n].t) + np.linalg.norm(
+                poses[n].R - prev[n].R) * self.scene.colliders[n].radius) for n in poses}
             q_t = (1 - frac) * self._prev_target + frac * self.q_target
             with np.errstate(all="ignore"):
                 q_new, contact, it = self._substep(h, poses, q_t, use_fields)
@@ -465,6 +474,8 @@ class Simulator:
             if fld is not None and frames is None:
                 frames = self.subspace.frames(self.q)
             st = self._stage(name, fld, pose, reach, np.zeros(0, np.int64), frames)
+            if cfg.contact_margin > 0:  # the contact rows: within margin + this substep's sweep
+                st.margin = min(cfg.reach_margin, cfg.contact_margin + self._sweep.get(name, 0.0))
             if fld is not None:
                 st.gain = gain
                 dn = nodes[:-1] - pose.t
@@ -579,6 +590,7 @@ class Simulator:
         contact = self._contact_stage(q, poses, use_fields)
         if contact is not None:
             contact.q0 = q.copy()  # the state of its xs0 (the composed linear map)
+        cref = [contact]
         if self._Mh[0] != h:
             self._Mh = (h, self.M / (h * h) + self.D / h)
         Mh = self._Mh[1]
@@ -608,6 +620,7 @@ class Simulator:
             else:
                 Ee = self.elastic.energy(q)
             E += Ee
+            contact = cref[0]
             if contact is not None:
                 if grad:
                     Ec, gc, H = contact.energy(q, grad=True, compact=True)
@@ -621,18 +634,42 @@ class Simulator:
         refresh = [self._He is None or every <= 1 or (
             self._n_substeps % every == 0 and self.point_basis_motion(self._q_He) > 1e-5)]
         self._n_substeps += 1
+        q, it = self._newton(q, total, refresh)
+        if q is not None and contact is not None and contact.margin_min is not None:
+            # the contact rows were those within their margin of a collider at the start:
+            # if the solve moved a candidate point that far, it may have missed one, so the
+            # rows are found again at the solution and the solve repeats (once)
+            nodes = np.zeros((self.scene.mesh.n_nodes + 1, 3))
+            nodes[:-1] = (self._B_nodes @ q + self._o_nodes).reshape(-1, 3)
+            moved = contact.candidate_motion(nodes)
+            if moved >= contact.margin_min:
+                self.stats["contact_resolves"] += 1
+                contact = self._contact_stage(q, poses, use_fields)
+                if contact is not None:
+                    contact.q0 = q.copy()
+                cref[0] = contact
+                q, it2 = self._newton(q, total, refresh)
+                it += it2
+        return q, contact, it
+
+    def _newton(self, q: np.ndarray, total, refresh: list):
+        """The damped Newton solve of one substep from q: (q or None, iterations)."""
+        cfg = self.config
+        free = self.free
+        all_free = self._all_free
+        every = cfg.elastic_hessian_every
         it = 0
         cur = None  # (E, g, H) at q when the line search's accepted trial already has them
         for it in range(1, cfg.newton_iterations + 1):
             E, g, H = total(q, True) if cur is None else cur
             cur = None
             if not np.isfinite(E):
-                return None, contact, it
+                return None, it
             gf = g if all_free else g[free]
             dx = self._newton_step(self._H_base[2], H, gf)
             dec = -gf @ dx
             if not np.isfinite(dec) or dec < 0:
-                return None, contact, it
+                return None, it
             if 0.5 * dec < cfg.newton_tolerance:
                 break
             # trust region: no Newton step moves a (probe) surface point further than
@@ -672,8 +709,8 @@ class Simulator:
                     continue
                 break
         if not np.all(np.isfinite(q)):
-            return None, contact, it
-        return q, contact, it
+            return None, it
+        return q, it
 
     def _newton_step(self, A: np.ndarray, Hc, gf: np.ndarray) -> np.ndarray:
         """dx (free dofs) solving (A + H_c) dx = -g on the free dofs: A (d, d) the base
