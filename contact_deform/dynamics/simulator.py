@@ -82,6 +82,7 @@ class Simulator:
         self.collider_names = list(scene.colliders)
         self.skeleton = getattr(scene, "skeleton", None)
         self.joint_names = list(self.skeleton.dof_names) if self.skeleton is not None else []
+        self._joint_index = {n: i for i, n in enumerate(self.joint_names)}
         # ---- static reduced model (built and checked once) ----
         mass = scene.mesh.lumped_masses(self.material.density)  # (n,) [kg]
         m3 = np.repeat(mass, 3)
@@ -175,6 +176,7 @@ class Simulator:
         d = self.subspace.n_dof
         self.angles = np.zeros(len(self.joint_names))
         self.q_target = self._target(self.angles)
+        self._target_angles = self.angles.copy()  # the angles q_target is for (None: stale)
         self.q = self.q_target.copy()
         self.v = np.zeros(d)
         self.t = 0.0
@@ -209,8 +211,9 @@ class Simulator:
 
     def set_joint_targets(self, targets: dict[str, float]) -> list[str]:
         """Set named joint angles [rad]; returns the names that are not joints (ignored).
-        Joints not named keep their last target. ConfigError for a non-finite value."""
-        index = {n: i for i, n in enumerate(self.joint_names)}
+        Joints not named keep their last target. ConfigError for a non-finite value. The
+        bones' targets (forward kinematics) are computed once, at the next step."""
+        index = self._joint_index
         unknown = [n for n in targets if n not in index]
         bad = {n: v for n, v in targets.items() if n in index and not np.isfinite(v)}
         if bad:
@@ -219,7 +222,7 @@ class Simulator:
             if n in index:
                 self.angles[index[n]] = float(v)
         if self.skeleton is not None:
-            self.q_target = self._target(self.angles)
+            self._target_angles = None  # FK at the next step (inputs may come faster)
         return unknown
 
     # ---- the step -------------------------------------------------------------------------
@@ -227,6 +230,9 @@ class Simulator:
         """Advance one frame of ``config.dt`` (see the module docstring for recovery)."""
         t0, c0 = time.perf_counter(), time.thread_time()
         cfg = self.config
+        if self._target_angles is None:  # joint targets changed since the last step
+            self.q_target = self._target(self.angles)
+            self._target_angles = self.angles.copy()
         state = (self.q.copy(), self.v.copy())
         attempts = [(cfg.substeps, True, False), (cfg.substeps * cfg.recovery_substeps, True, True),
                     (cfg.substeps * cfg.recovery_substeps, False, True)]

@@ -122,6 +122,11 @@ def main(argv: list[str] | None = None) -> int:
     rclpy.shutdown()
     rates = [float(v["contact_deform: simulation/achieved_rate_hz"]) for t, v in diags
              if t0 + 2 < t < t0 + a.duration]
+    # per diagnostics message: seconds since the load began, the rate, the steps skipped so
+    # far (the clock skips ahead when the node falls max_lag behind)
+    timeline = [(round(t - t0, 2), float(v["contact_deform: simulation/achieved_rate_hz"]),
+                 int(v.get("contact_deform: simulation/skipped_steps", 0))) for t, v in diags]
+    during = [k for t, _, k in timeline if t <= a.duration]
     last = diags[-1][1]
     report = {
         "duration_s": a.duration, "poses_sent": n_pose, "joint_states_sent": n_joint,
@@ -131,6 +136,8 @@ def main(argv: list[str] | None = None) -> int:
         "rss_mb_start": rss0, "rss_mb_end_of_load": rss[-1][1], "rss_mb_after_burst": rss_end,
         "rss_growth_mb": rss[-1][1] - rss0, "rss_timeline": rss,
         "diagnostics_during_burst_window": len(diags) - n_before,
+        "skipped_steps_during_load": (during[-1] if during else 0),
+        "rate_timeline": timeline,
         "node_counters": {k.split("/", 1)[1]: v for k, v in last.items()
                           if k.startswith("contact_deform: inputs/")},
         "node_sim": {k.split("/", 1)[1]: v for k, v in last.items()
