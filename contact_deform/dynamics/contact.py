@@ -330,6 +330,7 @@ class SurfaceContact:
             # one substep times dr/dz is far below the output tolerance)
             keep = np.zeros(len(active), bool)
             phis = []  # per stage: phi (p,) at x0 of its candidates
+            own = []  # per stage: its contact rows (positions into A)
             for st in stages:
                 cr = st.cand if st.contact_rows is None else st.contact_rows
                 mg = near if st.margin is None else st.margin
@@ -346,15 +347,27 @@ class SurfaceContact:
                         phi[inb] = st.collider.sdf_world(st.pose, xs0[rows] + self._du(rows))[0]
                 keep[cr[phi < mg]] = True
                 phis.append(phi)
+                own.append(cr[phi < mg])
             self.near = np.flatnonzero(keep)
             # x0 and J0 on the near rows (I elsewhere: those keep the constant u(xs0))
             nr = self.near
             self.J0n = np.broadcast_to(np.eye(3), (len(nr), 3, 3)).copy()
             self.x0n = xs0[nr].copy()
             if any(st.field is not None for st in stages) and len(nr):
-                nf = self.n_field_points
-                self.x0n, self.J0n, _ = self._field_at(xs0, True, rows=nr)
-                self.n_field_points = nf
+                if self._du_surf is None:
+                    # tet-node fields: x0 from their first passes; each field's Jacobian on
+                    # its own collider's contact rows only (another collider's rows keep its
+                    # u(xs0) constant over the substep, as every row off the near set does)
+                    self.x0n += self._du(nr)
+                    for st, rows in zip(stages, own):
+                        if st.field is None or st.umax == 0.0 or not len(rows):
+                            continue
+                        _, dJ, _ = self._node_eval(st, rows, True)  # cand = all of A here
+                        self.J0n[np.searchsorted(nr, rows)] += dJ
+                else:
+                    nf = self.n_field_points
+                    self.x0n, self.J0n, _ = self._field_at(xs0, True, rows=nr)
+                    self.n_field_points = nf
         else:
             self.near = np.arange(len(active))
         self.basis = point_basis.take(active[self.near], trim=True)  # energy / gradient rows
