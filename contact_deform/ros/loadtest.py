@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -25,6 +26,13 @@ def _rss_mb(pid: int) -> float:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024.0
     return float("nan")
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU time of a process and its threads so far [s] (/proc/<pid>/stat)."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -78,6 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         node_proc.kill()
         return 2
     rss0 = _rss_mb(node_proc.pid)
+    cpu0 = _cpu_s(node_proc.pid)
     clock = me.get_clock()
     t0 = time.monotonic()
     n_pose = n_joint = 0
@@ -103,6 +112,7 @@ def main(argv: list[str] | None = None) -> int:
             rss.append((int(t - t0), _rss_mb(node_proc.pid)))
         next_t += period  # an absolute schedule: late iterations do not sleep
         time.sleep(max(0.0, next_t - time.monotonic()))
+    node_cpu = (_cpu_s(node_proc.pid) - cpu0) / max(time.monotonic() - t0, 1e-9)
     t_burst = time.monotonic()
     c0 = a.colliders[0]
     for k in range(a.burst):
@@ -137,6 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         "rss_growth_mb": rss[-1][1] - rss0, "rss_timeline": rss,
         "diagnostics_during_burst_window": len(diags) - n_before,
         "skipped_steps_during_load": (during[-1] if during else 0),
+        "node_cpu_cores_during_load": node_cpu,  # CPU seconds per second, every thread
         "rate_timeline": timeline,
         "node_counters": {k.split("/", 1)[1]: v for k, v in last.items()
                           if k.startswith("contact_deform: inputs/")},
