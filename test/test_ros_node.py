@@ -202,3 +202,17 @@ def test_unwritable_record_path_disables_recording_not_the_node(hand_sim, tmp_pa
         assert h.wait(lambda: h.node.core.stats.steps > 3)  # the simulation goes on
     finally:
         h.close()
+
+
+def test_core_messages_of_every_severity_in_any_order(hand_sim):
+    """The core logs through one method at several severities (an error after a warning
+    after an info, repeatedly): rclpy ties a severity to each call site, so a single call
+    site for all of them raised ValueError and stopped the node."""
+    h = Harness(hand_sim)
+    try:
+        now = h.node._now()
+        for k, level in enumerate(["warn", "error", "info", "error", "warn", "info"]):
+            h.node.core.warn(f"key{k}", f"message {k} at {level}", now, level)
+            h.node._log(level, f"direct {k}")
+    finally:
+        h.close()

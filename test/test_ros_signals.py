@@ -74,3 +74,26 @@ def test_sigkill_leaves_a_recoverable_file(tmp_path):
     assert "recovered" in r.stdout
     msgs = list(bag.read_messages(tmp_path / "recovered"))
     assert sum(m.topic == "/contact_deform/mesh/points" for m in msgs) >= before
+
+
+def test_loadtest_command_reports_its_figures(tmp_path):
+    """The load command (issue 7's 60 s run, here 3 s on the small hand): the node in a
+    child process under two colliders' poses and joint states, then a burst; the report
+    holds the rate timeline, memory, CPU and skips, and the node exits cleanly."""
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "load.json"
+    r = subprocess.run([sys.executable, "-m", "contact_deform.ros.loadtest", "--duration", "3",
+                        "--variant", "small", "--burst", "500", "--out", str(out)],
+                       capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    rep = json.loads(out.read_text())
+    assert rep["node_exit"] == 0
+    assert rep["poses_sent"] > 0 and rep["joint_states_sent"] > 0
+    assert len(rep["rate_timeline"]) >= 3  # diagnostics at 2 Hz during the load and burst
+    assert all(len(e) == 3 and e[1] >= 0 for e in rep["rate_timeline"])
+    assert 0.0 < rep["node_cpu_cores_during_load"] < 2.5  # two cores at most (and threads)
+    assert abs(rep["rss_growth_mb"]) < 50.0 and isinstance(rep["skipped_steps_during_load"], int)
+    assert int(rep["node_counters"]["poses"]) > 0

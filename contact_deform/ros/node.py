@@ -114,8 +114,15 @@ class ContactDeformNode(Node):
                                      f"{cfg.torch_device!r}")
 
     def _log(self, level: str, msg: str) -> None:
+        # one call site per severity: rclpy refuses a call site whose severity changes
+        # ("Logger severity cannot be changed between calls")
         lg = self.get_logger()
-        {"info": lg.info, "warn": lg.warning, "error": lg.error}.get(level, lg.info)(msg)
+        if level == "error":
+            lg.error(msg)
+        elif level == "warn":
+            lg.warning(msg)
+        else:
+            lg.info(msg)
 
     def _now(self) -> int:
         return self.get_clock().now().nanoseconds
