@@ -273,9 +273,10 @@ class Simulator:
         h = cfg.dt / n_sub
         nit = 0
         contact = None
+        poses = self._prev_poses  # the colliders at the start of the next substep
         for s in range(1, n_sub + 1):
             frac = s / n_sub
-            prev = poses if s > 1 else self._prev_poses
+            prev = poses
             poses = {n: _interp_pose(self._prev_poses[n], self.poses[n], frac) for n in self.poses}
             # how far any point of each collider moved since the last substep (a bound:
             # |dt| + |dR|_F radius); the contact rows' margin grows by it
@@ -587,7 +588,6 @@ class Simulator:
 
     def _substep(self, h: float, poses: dict, q_t: np.ndarray, use_fields: bool):
         """One backward-Euler substep: (q_{n+1} or None, SurfaceContact | None, iterations)."""
-        cfg = self.config
         q_n, v_n = self.q, self.v
         q_pred = q_n + h * v_n
         pres = self.prescribed
@@ -600,8 +600,6 @@ class Simulator:
         if self._Mh[0] != h:
             self._Mh = (h, self.M / (h * h) + self.D / h)
         Mh = self._Mh[1]
-        free = self.free
-        all_free = self._all_free
         springs = bool(self.K_spring.any())
 
         def total(q, grad):
