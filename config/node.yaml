@@ -12,6 +12,7 @@ contact_deform_node:
     sim_rate: 90.0
     input_lead: 1.0                 # a fresh pose runs the next step up to 1 dt early
     max_lag: 0.25                   # [s] behind the clock by more: skip ahead (counted)
+    catch_up_tolerance: 1.0e-4      # [m] over 2 steps behind: a coarser Newton stop until caught up
     frame_id: world
     colliders: ["cube"]             # "name" (topic /contact_deform/<name>/pose) or "name=topic"
     joint_states_topic: /joint_states

@@ -203,3 +203,37 @@ def test_fuzz_joint_handler(hand_sim, names, pos):
     core.on_joint_state(joint_state_cdr(T0, names, pos), T0)
     assert np.all(np.isfinite(hand_sim.angles))
     assert_outputs_finite(core, core.step(T0))
+
+
+def test_catch_up_coarsens_newton_only_while_behind_the_clock(jelly_sim):
+    """NodeConfig.catch_up_tolerance: more than two steps behind the clock a step solves to
+    the coarser Newton tolerance (counted); on time it uses the simulator's own again. A
+    tolerance the simulator cannot take is refused at start."""
+    own = jelly_sim.config.newton_step_tolerance
+    core, _ = make_core(jelly_sim, catch_up_tolerance=1e-4)
+    seen = []
+    real_step = jelly_sim.step
+
+    def spy():
+        seen.append(jelly_sim.config.newton_step_tolerance)
+        return real_step()
+
+    jelly_sim.step = spy
+    try:
+        # the last state's stamp is t0 + steps dt; behind: now more than 2 dt past it
+        for now in (T0, T0 + 2 * DT,  # the first step sets t0 = T0; then lag 1 dt: on time
+                    T0 + 6 * DT,  # lag 4 dt: behind
+                    T0 + 7 * DT, T0 + 7 * DT,  # steps back to back: lag 4, then 3 dt
+                    T0 + 7 * DT):  # lag 2 dt: caught up
+            core.step(now)
+    finally:
+        del jelly_sim.step
+        jelly_sim.config = jelly_sim.config.replace(newton_step_tolerance=own)
+    assert seen == [own, own, 1e-4, 1e-4, 1e-4, own] and core.counters["catch_up_steps"] == 3
+    core, _ = make_core(jelly_sim, catch_up_tolerance=0.0)  # off: never changed
+    core.step(T0)
+    core.step(T0 + 10 * DT)
+    assert jelly_sim.config.newton_step_tolerance == own and "catch_up_steps" not in core.counters
+    from contact_deform.errors import ConfigError
+    with pytest.raises(ConfigError, match="catch_up_tolerance"):
+        make_core(jelly_sim, catch_up_tolerance=1.0)

@@ -77,6 +77,14 @@ class NodeCore:
         self.wall_times = wall_times
         self._log = log or (lambda level, msg: None)
         self.dt_ns = int(round(1e9 / cfg.sim_rate))
+        # the simulator's own Newton step tolerance, and the coarser one used while catching
+        # up with the clock (NodeConfig.catch_up_tolerance; see step)
+        self._tolerance = float(getattr(sim.config, "newton_step_tolerance", 0.0)) \
+            if hasattr(sim, "config") else None
+        if self._tolerance is not None and cfg.catch_up_tolerance and \
+                cfg.catch_up_tolerance >= sim.config.max_newton_step:
+            raise ConfigError(f"catch_up_tolerance={cfg.catch_up_tolerance!r} m: expected below "
+                              f"the simulator's max_newton_step ({sim.config.max_newton_step!r} m)")
         topics = cfg.collider_topics()
         unknown = sorted(set(topics) - set(sim.collider_names))
         if unknown:
@@ -243,6 +251,7 @@ class NodeCore:
             self.t0_ns = now_ns
             self._window = (now_ns, 0)
         self._apply_poses(now_ns)
+        self._catch_up(now_ns)
         try:
             res = self.sim.step()
         except Exception as e:  # noqa: BLE001 - the node must keep running; counted and logged
@@ -281,6 +290,22 @@ class NodeCore:
         for t, _ in out:
             st.published[t] = st.published.get(t, 0) + 1
         return out
+
+    def _catch_up(self, now_ns: int) -> None:
+        """More than two steps behind the clock (the last state's stamp older than 2 dt), the
+        simulator solves to NodeConfig.catch_up_tolerance (a coarser Newton stop: under
+        0.1 mm) until it has caught up, so a burst of heavy contact costs accuracy briefly
+        instead of a clock skip. The clock here is the caller's (offline processing never
+        falls behind, so its outputs stay deterministic). Counted as catch_up_steps."""
+        tol = self.cfg.catch_up_tolerance
+        if not tol or self._tolerance is None:
+            return
+        behind = self.t0_ns is not None and now_ns - self.stamp_ns() > 2 * self.dt_ns
+        want = max(tol, self._tolerance) if behind else self._tolerance
+        if self.sim.config.newton_step_tolerance != want:
+            self.sim.config = self.sim.config.replace(newton_step_tolerance=want)
+        if behind:
+            self.count("catch_up_steps")
 
     def _track(self, res) -> None:
         st = self.stats

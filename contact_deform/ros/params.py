@@ -31,6 +31,8 @@ class NodeConfig:
     sim_rate: float = 90.0              # simulation steps per second (dt = 1 / sim_rate)
     input_lead: float = 1.0             # a fresh pose runs the next step up to this x dt early
     max_lag: float = 0.25               # [s] further behind the clock: skip ahead (counted)
+    catch_up_tolerance: float = 1.0e-4  # [m] more than two steps behind the clock, steps solve
+                                        # to this Newton step tolerance until caught up (0 = off)
     frame_id: str = "world"             # world frame: poses in any other frame are rejected
     colliders: list[str] = field(default_factory=lambda: ["cube"])  # "name" or "name=topic"
     joint_states_topic: str = "/joint_states"
@@ -58,7 +60,7 @@ class NodeConfig:
             bad.append(f"sim_rate={self.sim_rate!r} (expected > 0)")
         for k in ("mesh_rate", "marker_rate", "contact_marker_rate", "diagnostics_rate",
                   "stale_timeout", "max_future", "max_collider_speed", "quat_tolerance",
-                  "log_throttle", "input_lead", "max_lag"):
+                  "log_throttle", "input_lead", "max_lag", "catch_up_tolerance"):
             v = getattr(self, k)
             if not (math.isfinite(v) and v >= 0):
                 bad.append(f"{k}={v!r} (expected >= 0)")
