@@ -32,6 +32,11 @@ default:
   culling: true             # skip colliders / points out of reach (false: evaluate everything)
   reach: 0.02               # field reach beyond the collider surface [m] (a field's own wins)
   reach_margin: 0.01        # extra margin for the per-step candidate points [m]
+  contact_spacing: 0.0      # [m] the contact energy on about one render vertex per this
+                            # spacing (each carrying its bin's area); the field and the output
+                            # keep every vertex. 0 = every vertex. Measured on the hand, two
+                            # colliders: 4.2 mm gives -18% step time with both pressing, the
+                            # same penetration, the output within 0.5 mm; left off by default
   contact_margin: 0.003     # [m] the contact rows: points within this of a collider plus how
                             # far the collider moved since the last substep, at most
                             # reach_margin; a solve moving a candidate that far finds the rows

@@ -400,3 +400,42 @@ def test_contact_margin_grows_with_the_collider_sweep():
     sim.step()
     want = 0.002 + np.linalg.norm(R - np.eye(3)) * 0.02
     assert sim._sweep["ball"] == pytest.approx(want)
+
+
+def test_contact_samples_keep_the_area_and_one_vertex_per_bin():
+    """results.contact_samples: about one render vertex per voxel (split by normal octant),
+    each carrying its bin's area, so the total area is kept; spacing 0 is every vertex."""
+    from contact_deform.dynamics.results import _vertex_areas, contact_samples
+
+    sc = embedded_box_scene((6, 6, 4))
+    V, F = np.asarray(sc.surface.vertices), np.asarray(sc.surface.faces)
+    a = _vertex_areas(V, F)
+    m0, a0 = contact_samples(V, F, a, 0.0)
+    assert m0.all() and np.array_equal(a0, a)
+    m, am = contact_samples(V, F, a, 0.02)
+    assert 0 < m.sum() < len(V) and np.all(am[~m] == 0) and np.all(am[m] > 0)
+    assert am.sum() == pytest.approx(a.sum(), rel=1e-12)
+    # per voxel: between 1 and 8 kept vertices (one per normal octant present), and the
+    # voxel's area is kept exactly
+    cell = np.floor((V - V.min(axis=0)) / 0.02).astype(int)
+    _, vox = np.unique(cell, axis=0, return_inverse=True)
+    vox = vox.ravel()
+    kept = np.bincount(vox, weights=m.astype(float))
+    assert kept.min() >= 1 and kept.max() <= 8
+    np.testing.assert_allclose(np.bincount(vox, weights=am), np.bincount(vox, weights=a), rtol=1e-12)
+    # a plate thinner than a voxel: its two sides share voxels but keep a vertex each
+    plate = boundary_surface(box_tet_mesh(np.array([0.0, 0.0, 0.0]), np.array([0.08, 0.08, 0.006]),
+                                          (8, 8, 1)))
+    Vp, Fp = np.asarray(plate.vertices), np.asarray(plate.faces)
+    ap = _vertex_areas(Vp, Fp)
+    mp, amp = contact_samples(Vp, Fp, ap, 0.02)
+    for side in (Vp[:, 2] > 0.003, Vp[:, 2] < 0.003):
+        assert mp[side].sum() >= 16 and amp[side].sum() == pytest.approx(ap[side].sum(), rel=0.2)
+    top = V[:, 2] > V[:, 2].max() - 1e-9
+    assert (m & top).any() and (m & (V[:, 2] < 1e-9)).any()
+    # the simulator uses them for the default path's contact rows only
+    sim = Simulator(sc, {"ball": None}, cfg(contact_spacing=0.02))
+    sim.set_collider_pose("ball", Pose(np.eye(3), [0.004, -0.003, 0.075]))
+    contact = sim._contact_stage(sim.q.copy(), sim.poses, True)
+    assert sim.contact_mask[contact.active].all() and len(contact.active) > 0
+    np.testing.assert_allclose(contact.k_a, sim.config.contact_stiffness * sim.contact_areas[contact.active])

@@ -48,6 +48,11 @@ class SimConfig:
     # collider moved since the last substep, at most reach_margin; a solve that moves a
     # candidate point that far finds them again (0: reach_margin)
     contact_margin: float = 0.0
+    # the contact energy runs on about one render vertex per this spacing [m] (a voxel grid
+    # of the rest surface, each kept vertex carrying its bin's area; results.contact_samples);
+    # the field and the output still cover every vertex. 0: every vertex. The default
+    # (tet-node) path only
+    contact_spacing: float = 0.0
     taper_width: float = 0.006
     cubature_elements: int = 240
     cubature_poses: int = 8
@@ -69,6 +74,7 @@ class SimConfig:
             "reach": self.reach > 0, "taper_width": 0 < self.taper_width <= self.reach,
             "reach_margin": self.reach_margin >= 0, "max_vertex_step": self.max_vertex_step > 0,
             "field_fade": self.field_fade >= 0, "contact_margin": self.contact_margin >= 0,
+            "contact_spacing": self.contact_spacing >= 0,
             "recovery_substeps": self.recovery_substeps >= 1,
             "field_points": self.field_points in ("nodes", "surface"),
         }

@@ -36,7 +36,7 @@ from .contact import (ColliderStage, ContactInfo, PointBasis, RadialField, Surfa
                       _embed_apply, node_first_pass, taper)
 from .fields import load_fields
 from .reduced import ReducedElastic
-from .results import StepResult, _interp_pose, _vertex_areas
+from .results import StepResult, _interp_pose, _vertex_areas, contact_samples
 from .settings import SimConfig
 
 __all__ = ["Simulator", "SimConfig", "StepResult", "ContactInfo", "RadialField", "load_fields"]
@@ -119,6 +119,10 @@ class Simulator:
         self.surface_faces = np.asarray(surf.faces)
         self.rest_vertices = (self.B_surf @ self.q_rest + self.o_surf).reshape(-1, 3)
         self.areas = _vertex_areas(self.rest_vertices, self.surface_faces)  # (k,) [m^2]
+        # the contact rows of the default path: a subset of the render vertices carrying the
+        # areas of the ones left out (SimConfig.contact_spacing; all of them at 0)
+        self.contact_mask, self.contact_areas = contact_samples(
+            self.rest_vertices, self.surface_faces, self.areas, cfg.contact_spacing)
         # ---- which dofs are solved ----
         self.bone_dofs = np.zeros(d, bool)  # dofs pulled to (or set to) the FK targets
         if self.skeleton is not None:
@@ -496,9 +500,11 @@ class Simulator:
         if not stages:
             return None
         masks = []  # per stage: the render points that are its contact candidates
+        sub = None if cfg.contact_spacing <= 0 else self.contact_mask
         for st, r2 in zip(stages, r2s):
             rc = st.collider.radius + cfg.reach_margin + ub + grow
-            masks.append(r2 < rc * rc)
+            m = r2 < rc * rc
+            masks.append(m if sub is None else m & sub)
         union = masks[0] if len(masks) == 1 else np.logical_or.reduce(masks)
         active = np.flatnonzero(union)
         if len(active) == 0 and ub == 0.0:
@@ -511,7 +517,7 @@ class Simulator:
                 st.cand = pos
             else:  # the field displaces every row; its contact candidates are its own
                 st.cand, st.E, st.contact_rows = np.arange(len(active)), (Ei, Ew), pos
-        return SurfaceContact(self.point_basis, active, xs0, self.areas[active], stages,
+        return SurfaceContact(self.point_basis, active, xs0, self.contact_areas[active], stages,
                               cfg.contact_stiffness, cfg.taper_width, linearised=True,
                               hessian_rows=cfg.contact_hessian_rows, near=cfg.reach_margin,
                               col_max=self._col_max, embed_all=(self._emb_idx, self._emb_w))
