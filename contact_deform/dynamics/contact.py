@@ -94,7 +94,6 @@ class ColliderStage:
     n_nodes: int = 0  # nodes in the mesh
     Un: np.ndarray | None = None  # (n + 1, 3) world u at the nodes (first pass; 0 off them)
     umax: float = 0.0  # the largest |u| at the nodes (first pass)
-    cpos: np.ndarray | None = None  # (|A|,) position in cand of each active row (-1: none)
     n_evaluated: int = 0  # nodes the first pass evaluated
     gain: float = 1.0  # the field's fade-in for this substep (SimConfig.field_fade), held
     margin: float | None = None  # its contact rows' distance margin [m] (None: ``near``)
@@ -202,6 +201,22 @@ def _clamp_field(r: np.ndarray, drdz: np.ndarray | None, limit: float) -> None:
     r[over] = r[over] * sc[:, None]
 
 
+def _world_field(r: np.ndarray, drdz: np.ndarray | None, R: np.ndarray, s: np.ndarray,
+                 ds: np.ndarray, zc: np.ndarray, dist: np.ndarray):
+    """(u (m, 3), du/dx (m, 3, 3) or None) in world of a field's (clamped) output r (m, 3)
+    and dr/dz at collider-frame points zc (m, 3), |zc| = dist, tapered by s (ds = s'):
+    u = s R r, du/dx = s R drdz R^T + (R r) s' n^T with n = R zc / |zc|."""
+    rw = r @ R.T  # (m, 3) world
+    u = s[:, None] * rw
+    if drdz is None:
+        return u, None
+    m = len(drdz)  # R drdz R^T as two GEMMs (a stacked 3x3 matmul is slow)
+    A = (drdz.reshape(-1, 3) @ R.T).reshape(m, 3, 3).transpose(1, 0, 2).reshape(3, -1)
+    Jr = (R @ A).reshape(3, m, 3).transpose(1, 0, 2)
+    nw = (zc / np.maximum(dist, 1e-12)[:, None]) @ R.T
+    return u, s[:, None, None] * Jr + (ds[:, None] * rw)[:, :, None] * nw[:, None, :]
+
+
 def node_first_pass(st: ColliderStage, taper_width: float) -> int:
     """The first (no-Jacobian) pass of a tet-node field: st.Un (n + 1, 3) its world
     displacement s R r at every live node (zero elsewhere and on the padding row n),
@@ -252,19 +267,14 @@ def _node_values(st: ColliderStage, nodes, xn, Wn, grad: bool, taper_width: floa
         if keep and not grad and callable(getattr(fld, "drdz_at", None)):
             st.pass1 = (nodes, zc, dist, s, ds, r.copy(), getattr(fld, "_cache", None))
     _clamp_field(r, drdz, st.limit)
-    rw = r @ R.T  # (m, 3) world
-    m = len(nodes)
     if st.gain != 1.0:  # the fade-in (constant within the substep)
         s, ds = st.gain * s, st.gain * ds
+    u, J = _world_field(r, drdz, R, s, ds, zc, dist)
     Un = np.zeros((n_all + 1, 12 if grad else 3))
-    Un[nodes, :3] = s[:, None] * rw
-    if grad:  # R drdz R^T as two GEMMs, plus the taper's (R r) s' n^T
-        A = (drdz.reshape(-1, 3) @ R.T).reshape(m, 3, 3).transpose(1, 0, 2).reshape(3, -1)
-        Jr = (R @ A).reshape(3, m, 3).transpose(1, 0, 2)
-        nw = (zc / np.maximum(dist, 1e-12)[:, None]) @ R.T
-        Un[nodes, 3:] = (s[:, None, None] * Jr + (ds[:, None] * rw)[:, :, None] *
-                         nw[:, None, :]).reshape(m, 9)
-    return Un, m
+    Un[nodes, :3] = u
+    if grad:
+        Un[nodes, 3:] = J.reshape(len(nodes), 9)
+    return Un, len(nodes)
 
 
 class SurfaceContact:
@@ -291,6 +301,10 @@ class SurfaceContact:
         if not linearised and any(st.nodes is not None for st in stages):
             raise ValueError("a field on the tet nodes (ColliderStage.nodes) needs the linearised "
                              "path (it is evaluated at xs0 only); got linearised=False")
+        if any(st.nodes is not None and len(st.cand) != len(active) for st in stages):
+            raise ValueError("a field on the tet nodes displaces every active row: its "
+                             "ColliderStage.cand must be all of A (the contact rows go in "
+                             "contact_rows)")
         self.active = active
         self.stages = stages
         # ((k, L) node indices, (k, L) weights): the embedding of every render point, when
@@ -315,7 +329,7 @@ class SurfaceContact:
             # live nodes only (st.Un) and carried to a render row when that row is needed;
             # a field on the render points runs on every candidate (x0 over A)
             if any(st.field is not None and st.nodes is None for st in stages):
-                self._du_surf = self._field_at(xs0, False, node_stages=False)[0] - xs0
+                self._du_surf = self._field_at(xs0, False)[0] - xs0
             for st in stages:
                 if st.field is not None and st.nodes is not None:
                     self.n_field_points += node_first_pass(st, taper_width) if st.Un is None \
@@ -409,7 +423,7 @@ class SurfaceContact:
             flat = (np.arange(0, 3 * p * w, w).reshape(p, 3, 1) + self._loc[:, None, :]).ravel()
             Ad = np.zeros((p, 3, w))
             Ad.ravel()[flat] = V.ravel()
-            self._fast = [Ad, None, a, b, col_max]
+            self._fast = [Ad, a, b, col_max]
         self.x_near = None  # (|near|, 3) the near rows' x at the last ``final`` / ``output``
         self.umax = 0.0
 
@@ -426,34 +440,20 @@ class SurfaceContact:
         n = len(self.active) if rows is None else len(rows)
         du = np.zeros((n, 3)) if self._du_surf is None else \
             (self._du_surf.copy() if rows is None else self._du_surf[rows])
-        for st in self.stages:
+        for st in self.stages:  # a tet-node field's cand (and E) is every row of A
             if st.field is None or st.nodes is None or st.umax == 0.0:
                 continue
-            Ei, Ew = st.E
-            if len(st.cand) == len(self.active):  # every row (sorted, unique)
-                if rows is not None:
-                    Ei, Ew = Ei[rows], Ew[rows]
-                du += _embed_apply(Ei, Ew, st.Un)
-                continue
-            if rows is None:
-                du[st.cand] += _embed_apply(Ei, Ew, st.Un)
-                continue
-            if st.cpos is None:
-                st.cpos = -np.ones(len(self.active), np.int64)
-                st.cpos[st.cand] = np.arange(len(st.cand))
-            pc = st.cpos[rows]
-            ok = np.flatnonzero(pc >= 0)
-            if len(ok):
-                du[ok] += _embed_apply(Ei[pc[ok]], Ew[pc[ok]], st.Un)
+            Ei, Ew = st.E if rows is None else (st.E[0][rows], st.E[1][rows])
+            du += _embed_apply(Ei, Ew, st.Un)
         return du
 
     # ---- the displaced points ----------------------------------------------------------
-    def _field_at(self, xs: np.ndarray, grad: bool, rows: np.ndarray | None = None,
-                  node_stages: bool = True):
+    def _field_at(self, xs: np.ndarray, grad: bool, rows: np.ndarray | None = None):
         """x (|A|, 3) = xs + sum_c u_c, J (|A|, 3, 3) dx/dxs (None unless grad), max |u|,
-        for xs (|A|, 3) at the active points (exact field evaluations). ``rows``: only
-        these positions of A (sorted; x and J then have len(rows) rows; xs stays (|A|, 3)).
-        ``node_stages`` False: the render-point fields only (the tet-node ones left out)."""
+        for xs (|A|, 3) at the active points (exact field evaluations) of the render-point
+        fields. ``rows``: only these positions of A (sorted; x and J then have len(rows)
+        rows; xs stays (|A|, 3)). The tet-node fields are not here: they need the linearised
+        path (checked in __init__), which carries them by ``_du`` and ``_node_eval``."""
         if rows is not None:
             pos = -np.ones(len(xs), np.int64)
             pos[rows] = np.arange(len(rows))
@@ -462,11 +462,7 @@ class SurfaceContact:
         J = np.broadcast_to(np.eye(3), (len(xs), 3, 3)).copy() if grad else None
         nf = 0
         for st in self.stages:
-            if st.field is None:
-                continue
-            if st.nodes is not None:
-                if node_stages:
-                    nf += self._node_field(st, x, J, None if rows is None else pos)
+            if st.field is None or st.nodes is not None:
                 continue
             cand, W = (st.cand, st.W) if st.fidx is None else (st.cand[st.fidx], st.W)
             if rows is not None:
@@ -487,55 +483,15 @@ class SurfaceContact:
             nf += len(zc)
             r = np.asarray(r, np.float64)
             drdz = np.asarray(drdz, np.float64) if grad else None
-            live = slice(None)
-            idx = cand
             _clamp_field(r, drdz, st.limit)
-            sl = s[live]
-            x[idx] += sl[:, None] * (r @ R.T)  # world; idx unique within one collider
+            u, dJ = _world_field(r, drdz, R, s, ds, zc, dist)
+            x[cand] += u  # world; cand unique within one collider
             if grad:
-                # z-derivative, in world: R drdz R^T, plus the taper's: (R r) s' (d|z|/dx_s)^T
-                p = len(drdz)  # Jr = R drdz R^T (p, 3, 3) as two GEMMs (stacked 3x3 matmul is slow)
-                A = (drdz.reshape(-1, 3) @ R.T).reshape(p, 3, 3).transpose(1, 0, 2).reshape(3, -1)
-                Jr = (R @ A).reshape(3, p, 3).transpose(1, 0, 2)
-                nw = (zc[live] / np.maximum(dist[live], 1e-12)[:, None]) @ R.T
-                J[idx] += sl[:, None, None] * Jr + (ds[live, None] * (r @ R.T))[:, :, None] * nw[:, None, :]
+                J[cand] += dJ
         self.n_field_points = max(self.n_field_points, nf)
         du = x - xs
         un = np.einsum("ij,ij->i", du, du)
         return x, J, float(np.sqrt(un.max(initial=0.0)))
-
-    def _node_field(self, st: ColliderStage, x: np.ndarray, J: np.ndarray | None,
-                    pos: np.ndarray | None) -> int:
-        """Add the displacement of a field evaluated at the tet nodes to x (and its Jacobian
-        to J): u_s = E u_n, dx/dx_s = I + E (du_n/dx_n) -- the embedding is linear, and the
-        taper is applied at the nodes (smooth in space and time: no seam). ``pos``: (|A|,)
-        position of each active point in the output rows (-1: not wanted), or None (all).
-        The nodes are at their positions at xs0 (the linearised path evaluates there only):
-        u_n from the first pass (``node_first_pass``), du_n/dx_n only at the nodes the wanted
-        rows use. Returns the nodes evaluated."""
-        nf = 0
-        if st.Un is None:
-            nf = node_first_pass(st, self.taper_width)
-        cand, sel = st.cand, None
-        if pos is not None:
-            pc = pos[cand]
-            sel = np.flatnonzero(pc >= 0)
-            cand = pc[sel]
-        whole = len(cand) == len(x)  # cand is sorted and unique: then it is every row
-        if J is not None:  # u and its Jacobian at these rows, from one embedding product
-            du, dJ, nf = self._node_eval(st, sel, True)
-        else:
-            Ei, Ew = st.E if sel is None else (st.E[0][sel], st.E[1][sel])
-            du, dJ = _embed_apply(Ei, Ew, st.Un), None
-        if whole:
-            x += du
-            if J is not None:
-                J += dJ
-        else:
-            x[cand] += du
-            if J is not None:
-                J[cand] += dJ
-        return nf
 
     def _node_eval(self, st: ColliderStage, sel: np.ndarray | None, grad: bool):
         """(E u_n (p, 3), E du_n/dx_n (p, 3, 3) or None, nodes evaluated) at the candidates
@@ -638,10 +594,8 @@ class SurfaceContact:
         rows = self.active[self.near]
         if len(rows):
             xs = _embed_apply(Ei[rows], Ew[rows], nodes)
-            xs0n = self.xs0[self.near]
-            dn = (self.x0n - xs0n) + np.einsum("pij,pj->pi", self.J0n - np.eye(3), xs - xs0n)
-            dn = _clamp(dn, None, self.limit)[0]
-            x[rows] = xs + dn
+            x[rows], _ = self._linear(xs, self.near, False)
+            dn = x[rows] - xs
             if un2 is None:
                 un2 = np.zeros(len(x))
             un2[rows] = np.einsum("ij,ij->i", dn, dn)
@@ -668,12 +622,12 @@ class SurfaceContact:
     def _energy(self, q: np.ndarray, grad: bool):
         fast = self._fast is not None and self.q0 is not None
         if fast:
-            _, c, a, b, colmax = self._fast
+            _, a, b, colmax = self._fast
             if colmax is None:  # the largest |basis entry| per dof over the near rows
                 colmax = np.zeros(self.basis.n_dof + 1)
                 np.maximum.at(colmax, self.basis.cols.ravel(),
                               np.abs(self.basis.vals).max(axis=1).ravel())
-                colmax = self._fast[4] = colmax[:-1]
+                colmax = self._fast[3] = colmax[:-1]
             mot = np.sqrt(3.0) * float(colmax @ np.abs(q - self.q0))  # >= |xs - xs0| per point
             if b > 0 and a + b * mot > self.limit:
                 fast = False

@@ -105,8 +105,6 @@ class Simulator:
         # the same embedding padded per render point: (k, L) node indices (padding: n, the
         # zero row of the node arrays) and (k, L) weights (padding: 0)
         self._emb_idx, self._emb_w = _padded_rows(self._embed)
-        self._embed_pat = self._embed.copy()  # its pattern: 1 where a render point uses a node
-        self._embed_pat.data[:] = 1.0
         self._B_nodes = sp.csr_matrix(B)  # (3n, d)
         self._o_nodes = np.asarray(sub.offset, float)  # (3n,)
         self.o_surf = Ek @ sub.offset  # (3k,)
@@ -140,6 +138,7 @@ class Simulator:
         self.stats = {"steps": 0, "recovered": 0, "fallback": 0, "failed": 0,
                       "contact_resolves": 0}
         self._sweep = {}  # collider -> its motion since the last substep (_advance)
+        self._nodes_q = None  # (q, (n + 1, 3) nodes): the last state's nodes (_nodes_at)
         self._all_free = bool(self.free.all())
         self._Mh = (None, None)  # (h, M/h^2 + D/h)
         self._H_base = (None, None, None)  # (h, H_el, M/h^2 + D/h + K_spring + H_el)
@@ -300,10 +299,7 @@ class Simulator:
         if contact is not None and contact.embed_all is not None:
             # every render point from one embedding product: x = E (B q + o + u_nodes),
             # the near rows linearised (SurfaceContact.output)
-            nodes = np.zeros((self.scene.mesh.n_nodes + 1, 3))
-            nodes[:-1] = (self._B_nodes @ self.q + self._o_nodes).reshape(-1, 3)
-            self._nodes_cache = (self.q.copy(), nodes[:-1])  # the next step's first box
-            xs = contact.output(nodes)
+            xs = contact.output(self._nodes_at(self.q))  # (cached: the solve's last check)
         else:
             xs = self.surface(self.q)
             if contact is not None:
@@ -352,7 +348,7 @@ class Simulator:
         if on_nodes and cfg.culling:
             return self._contact_stage_nodes(q_pred, poses, use_fields, lo, hi)
         xs = self.surface(q_pred)
-        nodes = self._nodes_cache[1]  # (n, 3) tet nodes at q_pred
+        nodes = self._nodes_at(q_pred)[:-1]  # (n, 3) tet nodes at q_pred
         lo, hi = self._node_box(q_pred)  # holds the surface's box (cheaper than its min/max)
         frames = None
         stages, cands = [], []
@@ -447,8 +443,7 @@ class Simulator:
         holding the object this substep (the caller's grown one)."""
         cfg = self.config
         n = self.scene.mesh.n_nodes
-        nodes = np.zeros((n + 1, 3))  # + the padding row of the embedding (zero)
-        nodes[:-1] = (self._B_nodes @ q_pred + self._o_nodes).reshape(-1, 3)
+        nodes = self._nodes_at(q_pred)  # (n + 1, 3): + the padding row of the embedding
         frames = None
         stages, r2s = [], []
         ub = 0.0  # bound on |u| from this substep's fields at any render point
@@ -546,17 +541,23 @@ class Simulator:
 
     def surface(self, q: np.ndarray) -> np.ndarray:
         """(k, 3) render surface x_s = E (B q + o) at state q, world [m]."""
-        nodes = (self._B_nodes @ q + self._o_nodes).reshape(-1, 3)
-        self._nodes_cache = (q.copy(), nodes)
-        return self._embed @ nodes
+        return self._embed @ self._nodes_at(q)[:-1]
+
+    def _nodes_at(self, q: np.ndarray) -> np.ndarray:
+        """(n + 1, 3) the tet nodes B q + o at state q plus the embedding's padding row
+        (zero), for the last state asked (a step asks for the same state several times:
+        culling box, contact stage, the solve's check, output). Read only."""
+        c = self._nodes_q
+        if c is not None and np.array_equal(c[0], q):
+            return c[1]
+        nodes = np.zeros((self.scene.mesh.n_nodes + 1, 3))
+        nodes[:-1] = (self._B_nodes @ q + self._o_nodes).reshape(-1, 3)
+        self._nodes_q = (q.copy(), nodes)
+        return nodes
 
     def _node_box(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(lo (3,), hi (3,)) bounding box of the tet nodes at q (cached from ``surface``)."""
-        c = getattr(self, "_nodes_cache", None)
-        if c is not None and np.array_equal(c[0], q):
-            nodes = c[1]
-        else:
-            nodes = (self._B_nodes @ q + self._o_nodes).reshape(-1, 3)
+        """(lo (3,), hi (3,)) bounding box of the tet nodes at q."""
+        nodes = self._nodes_at(q)[:-1]
         return nodes.min(axis=0), nodes.max(axis=0)
 
     def point_basis_motion_from(self, qa: np.ndarray, qb: np.ndarray) -> float:
@@ -649,9 +650,7 @@ class Simulator:
             # the contact rows were those within their margin of a collider at the start:
             # if the solve moved a candidate point that far, it may have missed one, so the
             # rows are found again at the solution and the solve repeats (once)
-            nodes = np.zeros((self.scene.mesh.n_nodes + 1, 3))
-            nodes[:-1] = (self._B_nodes @ q + self._o_nodes).reshape(-1, 3)
-            moved = contact.candidate_motion(nodes)
+            moved = contact.candidate_motion(self._nodes_at(q))
             if moved >= contact.margin_min:
                 self.stats["contact_resolves"] += 1
                 contact = self._contact_stage(q, poses, use_fields)
