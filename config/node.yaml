@@ -11,8 +11,10 @@ contact_deform_node:
     sim_config: ""                  # "" = config/sim.yaml
     sim_rate: 90.0
     input_lead: 1.0                 # a fresh pose runs the next step up to 1 dt early
+    input_poll_rate: 360.0          # [Hz] inputs polled at this rate; 0 = a callback per message
     max_lag: 0.25                   # [s] behind the clock by more: skip ahead (counted)
     catch_up_tolerance: 1.0e-4      # [m] over 2 steps behind: a coarser Newton stop until caught up
+    catch_up_spacing: 6.0e-3        # [m] ... and contact rows about this far apart (0 = off)
     frame_id: world
     colliders: ["cube"]             # "name" (topic /contact_deform/<name>/pose) or "name=topic"
     joint_states_topic: /joint_states

@@ -208,14 +208,19 @@ def test_fuzz_joint_handler(hand_sim, names, pos):
 def test_catch_up_coarsens_newton_only_while_behind_the_clock(jelly_sim):
     """NodeConfig.catch_up_tolerance: more than two steps behind the clock a step solves to
     the coarser Newton tolerance (counted); on time it uses the simulator's own again. A
-    tolerance the simulator cannot take is refused at start."""
+    tolerance the simulator cannot take is refused at start. NodeConfig.catch_up_spacing
+    likewise thins the contact rows only while behind (their set built at start)."""
     own = jelly_sim.config.newton_step_tolerance
-    core, _ = make_core(jelly_sim, catch_up_tolerance=1e-4)
-    seen = []
+    own_sp = jelly_sim.config.contact_spacing
+    core, _ = make_core(jelly_sim, catch_up_tolerance=1e-4, catch_up_spacing=0.02)
+    assert 0.02 in jelly_sim._contact_sets  # built at start, not in the first late step
+    seen, seen_sp, rows = [], [], []
     real_step = jelly_sim.step
 
     def spy():
         seen.append(jelly_sim.config.newton_step_tolerance)
+        seen_sp.append(jelly_sim.config.contact_spacing)
+        rows.append(int(jelly_sim.contact_mask.sum()))
         return real_step()
 
     jelly_sim.step = spy
@@ -228,12 +233,20 @@ def test_catch_up_coarsens_newton_only_while_behind_the_clock(jelly_sim):
             core.step(now)
     finally:
         del jelly_sim.step
-        jelly_sim.config = jelly_sim.config.replace(newton_step_tolerance=own)
+        jelly_sim.config = jelly_sim.config.replace(newton_step_tolerance=own,
+                                                    contact_spacing=own_sp)
     assert seen == [own, own, 1e-4, 1e-4, 1e-4, own] and core.counters["catch_up_steps"] == 3
+    assert seen_sp == [own_sp, own_sp, 0.02, 0.02, 0.02, own_sp]
+    n_all = len(jelly_sim.rest_vertices)
+    assert rows[0] == rows[1] == rows[5] == n_all and 0 < rows[2] < 0.9 * n_all
+    # the thinned rows carry the whole surface's area
+    mask, areas = jelly_sim.contact_set(0.02)
+    assert np.isclose(areas[mask].sum(), jelly_sim.areas.sum()) and not areas[~mask].any()
     core, _ = make_core(jelly_sim, catch_up_tolerance=0.0)  # off: never changed
     core.step(T0)
     core.step(T0 + 10 * DT)
     assert jelly_sim.config.newton_step_tolerance == own and "catch_up_steps" not in core.counters
+    assert jelly_sim.config.contact_spacing == own_sp
     from contact_deform.errors import ConfigError
     with pytest.raises(ConfigError, match="catch_up_tolerance"):
         make_core(jelly_sim, catch_up_tolerance=1.0)

@@ -216,3 +216,28 @@ def test_core_messages_of_every_severity_in_any_order(hand_sim):
             h.node._log(level, f"direct {k}")
     finally:
         h.close()
+
+
+@pytest.mark.parametrize("poll_rate", [360.0, 0.0])
+def test_inputs_are_polled_or_taken_by_a_callback_per_message(hand_sim, poll_rate):
+    """NodeConfig.input_poll_rate > 0: the executor never runs the input subscriptions (no
+    wake-up per message); the timer takes the newest sample of each, and poses still reach
+    the simulation. 0: a callback per message, as before."""
+    h = Harness(hand_sim, colliders=["cube"], input_poll_rate=poll_rate)
+    calls = []
+    real = h.node._on_pose
+    h.node._on_pose = lambda accept, data: (calls.append(1), real(accept, data))
+    try:
+        sub = h.node.subs[0][0]
+        assert h.ex.can_execute(sub) is (poll_rate == 0)
+        assert h.node.timer.timer_period_ns == pytest.approx(1e9 / max(poll_rate, 180.0), rel=1e-6)
+        pub = h.peer.create_publisher(PoseStamped, "/contact_deform/cube/pose", SENSOR)
+        assert h.wait(lambda: pub.get_subscription_count() > 0)
+        for k in range(40):
+            pub.publish(_pose_msg(h.peer, -0.0325 + 0.004 * min(1.0, k / 20)))
+            time.sleep(0.01)
+        assert h.wait(lambda: h.node.core.counters.get("poses", 0) >= 10)
+        assert h.wait(lambda: h.node.core.stats.max_penetration > 1e-3)
+        assert (len(calls) > 0) is (poll_rate == 0)
+    finally:
+        h.close()

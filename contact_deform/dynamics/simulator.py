@@ -119,8 +119,8 @@ class Simulator:
         self.areas = _vertex_areas(self.rest_vertices, self.surface_faces)  # (k,) [m^2]
         # the contact rows of the default path: a subset of the render vertices carrying the
         # areas of the ones left out (SimConfig.contact_spacing; all of them at 0)
-        self.contact_mask, self.contact_areas = contact_samples(
-            self.rest_vertices, self.surface_faces, self.areas, cfg.contact_spacing)
+        self._contact_sets = {}  # spacing -> (mask, areas), see contact_set
+        self.contact_set(cfg.contact_spacing)
         # ---- which dofs are solved ----
         self.bone_dofs = np.zeros(d, bool)  # dofs pulled to (or set to) the FK targets
         if self.skeleton is not None:
@@ -495,7 +495,8 @@ class Simulator:
         if not stages:
             return None
         masks = []  # per stage: the render points that are its contact candidates
-        sub = None if cfg.contact_spacing <= 0 else self.contact_mask
+        cmask, careas = self.contact_set(cfg.contact_spacing)
+        sub = None if cfg.contact_spacing <= 0 else cmask
         for st, r2 in zip(stages, r2s):
             rc = st.collider.radius + cfg.reach_margin + ub + grow
             m = r2 < rc * rc
@@ -512,10 +513,30 @@ class Simulator:
                 st.cand = pos
             else:  # the field displaces every row; its contact candidates are its own
                 st.cand, st.E, st.contact_rows = np.arange(len(active)), (Ei, Ew), pos
-        return SurfaceContact(self.point_basis, active, xs0, self.contact_areas[active], stages,
+        return SurfaceContact(self.point_basis, active, xs0, careas[active], stages,
                               cfg.contact_stiffness, cfg.taper_width, linearised=True,
                               hessian_rows=cfg.contact_hessian_rows, near=cfg.reach_margin,
                               col_max=self._col_max, embed_all=(self._emb_idx, self._emb_w))
+
+    def contact_set(self, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+        """(mask (k,), areas (k,)): the render vertices that are contact rows at this
+        ``contact_spacing`` and the area each carries (``results.contact_samples``), built
+        once per spacing (the config may change it between steps: the node's catch-up)."""
+        key = float(max(spacing, 0.0))
+        if key not in self._contact_sets:
+            self._contact_sets[key] = contact_samples(self.rest_vertices, self.surface_faces,
+                                                      self.areas, key)
+        return self._contact_sets[key]
+
+    @property
+    def contact_mask(self) -> np.ndarray:
+        """(k,) the contact rows at the current config's contact_spacing."""
+        return self.contact_set(self.config.contact_spacing)[0]
+
+    @property
+    def contact_areas(self) -> np.ndarray:
+        """(k,) the area each render vertex carries at the current contact_spacing [m^2]."""
+        return self.contact_set(self.config.contact_spacing)[1]
 
     def _weights_for(self, fld, nodes: bool = False) -> sp.csr_matrix:
         """(k, H) csr render weights (nodes: (n, H) the subspace's node weights) in the field

@@ -85,6 +85,12 @@ class NodeCore:
                 cfg.catch_up_tolerance >= sim.config.max_newton_step:
             raise ConfigError(f"catch_up_tolerance={cfg.catch_up_tolerance!r} m: expected below "
                               f"the simulator's max_newton_step ({sim.config.max_newton_step!r} m)")
+        # ... and the contact spacing used while catching up (NodeConfig.catch_up_spacing)
+        self._spacing = float(sim.config.contact_spacing) if self._tolerance is not None and \
+            hasattr(sim.config, "contact_spacing") else None
+        if self._spacing is not None and cfg.catch_up_tolerance and cfg.catch_up_spacing > 0 \
+                and hasattr(sim, "contact_set"):
+            sim.contact_set(max(cfg.catch_up_spacing, self._spacing))  # built now, not mid-run
         topics = cfg.collider_topics()
         unknown = sorted(set(topics) - set(sim.collider_names))
         if unknown:
@@ -294,16 +300,22 @@ class NodeCore:
     def _catch_up(self, now_ns: int) -> None:
         """More than two steps behind the clock (the last state's stamp older than 2 dt), the
         simulator solves to NodeConfig.catch_up_tolerance (a coarser Newton stop: under
-        0.1 mm) until it has caught up, so a burst of heavy contact costs accuracy briefly
-        instead of a clock skip. The clock here is the caller's (offline processing never
-        falls behind, so its outputs stay deterministic). Counted as catch_up_steps."""
+        0.1 mm) and puts its contact energy on rows about NodeConfig.catch_up_spacing apart
+        (SimConfig.contact_spacing) until it has caught up, so a burst of heavy contact costs
+        accuracy briefly instead of a clock skip (on the hand with both colliders pressing:
+        25% faster, the output within 0.84 mm of the full solve's). The clock here is the
+        caller's (offline processing never falls behind, so its outputs stay deterministic).
+        Counted as catch_up_steps."""
         tol = self.cfg.catch_up_tolerance
         if not tol or self._tolerance is None:
             return
         behind = self.t0_ns is not None and now_ns - self.stamp_ns() > 2 * self.dt_ns
-        want = max(tol, self._tolerance) if behind else self._tolerance
-        if self.sim.config.newton_step_tolerance != want:
-            self.sim.config = self.sim.config.replace(newton_step_tolerance=want)
+        want = {"newton_step_tolerance": max(tol, self._tolerance) if behind else self._tolerance}
+        if self._spacing is not None:
+            sp = self.cfg.catch_up_spacing
+            want["contact_spacing"] = max(sp, self._spacing) if behind and sp > 0 else self._spacing
+        if any(getattr(self.sim.config, k) != v for k, v in want.items()):
+            self.sim.config = self.sim.config.replace(**want)
         if behind:
             self.count("catch_up_steps")
 

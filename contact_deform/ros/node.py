@@ -12,8 +12,9 @@ Topics (QoS):
 - out <ns>/contacts     visualization_msgs/MarkerArray (colliders, contact points, force).
 - out /diagnostics      diagnostic_msgs/DiagnosticArray.
 Mesh outputs are published as pre-serialised CDR bytes (meshmsg.py). The simulation clock:
-step k is due at t0 + k dt (fixed dt); a timer at twice sim_rate runs due steps and a fresh
-pose may run the next one input_lead dt early; stamps are simulation time (core.py). Too far
+step k is due at t0 + k dt (fixed dt); a timer at input_poll_rate (at least twice sim_rate)
+takes the newest input samples and runs due steps, and a fresh pose may run the next one
+input_lead dt early; stamps are simulation time (core.py). Too far
 behind the clock (max_lag), the clock skips ahead by whole steps (counted). docs/ros.md has
 the parameter table and how to open the recordings.
 """
@@ -23,6 +24,7 @@ import sys
 
 import rclpy
 from rclpy._rclpy_pybind11 import RCLError
+from rclpy.callback_groups import CallbackGroup
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -42,6 +44,23 @@ LATCHED = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
 # a busy node simulate with poses several periods old. Only the newest pose matters.
 SENSOR = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                     reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
+
+
+class _Polled(CallbackGroup):
+    """A callback group the executor never runs: its subscriptions are not in the wait set,
+    and the node takes their newest sample itself (``_take_pending``, NodeConfig
+    input_poll_rate). At 1 kHz input the executor's wake-up per message cost the node 12%
+    of its CPU (py-spy, rclpy's ``_wait_for_ready_callbacks``); polling costs one take per
+    input per tick."""
+
+    def can_execute(self, entity) -> bool:
+        return False
+
+    def beginning_execution(self, entity) -> bool:
+        return False
+
+    def ending_execution(self, entity) -> None:
+        pass
 
 
 def _msg_class(type_name: str):
@@ -75,18 +94,23 @@ class ContactDeformNode(Node):
             self.pubs[topic] = self.create_publisher(
                 _msg_class(type_name), topic, LATCHED if kind == "latched" else RELIABLE)
             self._record_topic(topic, type_name, kind)
-        self.subs = []  # (subscription, accept(data) without stepping)
+        # inputs: taken by polling at input_poll_rate (never run by the executor), or a
+        # callback per message (input_poll_rate 0: a fresh pose can step at once)
+        self._poll = cfg.input_poll_rate > 0
+        group = _Polled() if self._poll else None
+        self.subs = []  # (subscription, accept(data) without stepping, is a pose)
         for name, ci in self.core.colliders.items():
             accept = (lambda data, n=name, t=ci.topic: self._accept_pose(n, t, data))
             self.subs.append((self.create_subscription(
                 _msg_class("geometry_msgs/msg/PoseStamped"), ci.topic,
-                lambda data, a=accept: self._on_pose(a, data), SENSOR, raw=True), accept))
+                lambda data, a=accept: self._on_pose(a, data), SENSOR, raw=True,
+                callback_group=group), accept, True))
             self._record_topic(ci.topic, "geometry_msgs/msg/PoseStamped", "sensor")
         if self.core.joint_names:
             t = cfg.joint_states_topic
             self.subs.append((self.create_subscription(
                 _msg_class("sensor_msgs/msg/JointState"), t, self._accept_joints, SENSOR,
-                raw=True), self._accept_joints))
+                raw=True, callback_group=group), self._accept_joints, False))
             self._record_topic(t, "sensor_msgs/msg/JointState", "sensor")
         self._publish(cfg.topic("mesh/topology"), self.core.topology(), self._now())
         # The clock: step k is due at t0 + (k + 1) dt. A timer at twice the sim rate runs due
@@ -94,7 +118,8 @@ class ContactDeformNode(Node):
         # follows the input with one step's latency instead of waiting for the tick.
         self._lead_ns = int(cfg.input_lead * self.core.dt_ns)
         self._max_lag_ns = int(cfg.max_lag * 1e9)
-        self.timer = self.create_timer(0.5 / cfg.sim_rate, self._tick)
+        rate = max(2.0 * cfg.sim_rate, cfg.input_poll_rate)
+        self.timer = self.create_timer(1.0 / rate, self._tick)
         self.get_logger().info(
             f"scene {cfg.scene}/{cfg.variant}: {self.core.n_vertices} vertices at "
             f"{cfg.sim_rate:g} Hz; colliders {cfg.collider_topics()}"
@@ -159,20 +184,26 @@ class ContactDeformNode(Node):
         self._record(self.cfg.joint_states_topic, data, now)
         return self.core.on_joint_state(data, now)
 
-    def _take_pending(self) -> None:
+    def _take_pending(self) -> bool:
         """Take the newest waiting sample of every input now, so that a step triggered by
-        one collider's pose also uses the others' (published together, arriving apart)."""
-        for sub, accept in self.subs:
+        one collider's pose also uses the others' (published together, arriving apart).
+        Returns whether a pose was accepted."""
+        fresh = False
+        for sub, accept, is_pose in self.subs:
             try:
                 with sub.handle:
                     got = sub.handle.take_message(sub.msg_type, sub.raw)
             except Exception:  # noqa: BLE001 - destroyed or shut down: nothing to take
                 continue
-            if got is not None:
-                accept(got[0])
+            if got is not None and accept(got[0]) and is_pose:
+                fresh = True
+        return fresh
 
     def _tick(self) -> None:
-        self._step_if_due(self._now(), 0)
+        # polled inputs: a fresh pose runs the next step up to input_lead dt early, as a
+        # pose callback does
+        fresh = self._poll and not self.done and self._take_pending()
+        self._step_if_due(self._now(), self._lead_ns if fresh else 0)
 
     def _step_if_due(self, now: int, lead_ns: int) -> None:
         """Step when the next state's time t0 + (k + 1) dt <= now + lead_ns."""

@@ -30,9 +30,15 @@ class NodeConfig:
     sim_config: str = ""                # sim settings file (default config/sim.yaml)
     sim_rate: float = 90.0              # simulation steps per second (dt = 1 / sim_rate)
     input_lead: float = 1.0             # a fresh pose runs the next step up to this x dt early
+    input_poll_rate: float = 360.0      # [Hz] inputs taken by polling at this rate (at least
+                                        # 2 x sim_rate), not woken per message; 0 = a callback
+                                        # per message (a fresh pose steps at once)
     max_lag: float = 0.25               # [s] further behind the clock: skip ahead (counted)
     catch_up_tolerance: float = 1.0e-4  # [m] more than two steps behind the clock, steps solve
                                         # to this Newton step tolerance until caught up (0 = off)
+    catch_up_spacing: float = 6.0e-3    # [m] ... and put the contact energy on about one render
+                                        # vertex per this spacing (SimConfig.contact_spacing;
+                                        # 0 = the simulator's own setting throughout)
     frame_id: str = "world"             # world frame: poses in any other frame are rejected
     colliders: list[str] = field(default_factory=lambda: ["cube"])  # "name" or "name=topic"
     joint_states_topic: str = "/joint_states"
@@ -60,7 +66,8 @@ class NodeConfig:
             bad.append(f"sim_rate={self.sim_rate!r} (expected > 0)")
         for k in ("mesh_rate", "marker_rate", "contact_marker_rate", "diagnostics_rate",
                   "stale_timeout", "max_future", "max_collider_speed", "quat_tolerance",
-                  "log_throttle", "input_lead", "max_lag", "catch_up_tolerance"):
+                  "log_throttle", "input_lead", "max_lag", "catch_up_tolerance", "catch_up_spacing",
+                  "input_poll_rate"):
             v = getattr(self, k)
             if not (math.isfinite(v) and v >= 0):
                 bad.append(f"{k}={v!r} (expected >= 0)")
