@@ -50,3 +50,26 @@ def test_case_specific_figures(report):
     assert pinch["both_in_contact"]
     assert pinch["force_y_N"][0] > 0 > pinch["force_y_N"][1]  # squeezed from both sides
     assert res["large_dt_stiff"]["jelly"]["dt"] == pytest.approx(1 / 30)
+
+
+def test_report_counts_the_contact_re_solves(report):
+    """Every case reports the simulator's contact re-solves (Simulator.stats, a fresh
+    simulator per case), and the table has the column."""
+    from types import SimpleNamespace
+
+    from contact_deform.dynamics.stability import Recorder
+
+    _, res, md = report
+    assert all(isinstance(f["contact_resolves"], int) and f["contact_resolves"] >= 0
+               for c in CASES for f in res[c].values())
+    assert "| contact re-solves |" in md
+    rec = Recorder()
+    sim = SimpleNamespace(stats={"contact_resolves": 0}, kinetic_energy=lambda: 0.0,
+                          elastic_energy=lambda: 0.0)
+    frame = SimpleNamespace(vertices=np.zeros((2, 3)), ok=True, recovered=False, fallback=False,
+                            max_displacement=0.0, contacts={}, step_seconds=1e-3,
+                            cpu_seconds=1e-3)
+    for n in (0, 2, 3):
+        sim.stats["contact_resolves"] = n
+        rec.add(sim, frame)
+    assert rec.figures()["contact_resolves"] == 3

@@ -42,6 +42,7 @@ class Recorder:
     not_ok: int = 0
     recovered: int = 0
     fallback: int = 0
+    contact_resolves: int = 0  # substeps whose contact rows were found again (Simulator.stats)
     max_u: float = 0.0
     max_pen: float = 0.0
     max_frame_motion: float = 0.0
@@ -59,6 +60,7 @@ class Recorder:
         self.not_ok += int(not res.ok)
         self.recovered += int(res.recovered)
         self.fallback += int(res.fallback)
+        self.contact_resolves = int(sim.stats.get("contact_resolves", 0))  # a fresh sim per case
         self.max_u = max(self.max_u, res.max_displacement)
         pen = max([c.max_penetration for c in res.contacts.values()] + [0.0])
         self.max_pen = max(self.max_pen, pen)
@@ -76,7 +78,8 @@ class Recorder:
         cm = np.asarray(self.cpu_ms)
         return {"frames": self.frames, "nonfinite_frames": self.nonfinite,
                 "held_frames": self.not_ok, "recovered_frames": self.recovered,
-                "fallback_frames": self.fallback, "max_contact_displacement_mm": 1e3 * self.max_u,
+                "fallback_frames": self.fallback, "contact_resolves": self.contact_resolves,
+                "max_contact_displacement_mm": 1e3 * self.max_u,
                 "max_penetration_mm": 1e3 * self.max_pen,
                 "max_frame_motion_mm": 1e3 * self.max_frame_motion,
                 "step_ms_median": float(np.median(ms)) if len(ms) else 0.0,
@@ -336,7 +339,8 @@ def run_suite(scene_names, variant: str = "full", small: bool = False, long_step
             log(f"  {c:15s} {'PASS' if ok else 'FAIL'}  {fig['frames']} frames, "
                 f"max pen {fig['max_penetration_mm']:.2f} mm, max |u| "
                 f"{fig['max_contact_displacement_mm']:.2f} mm, recovered {fig['recovered_frames']}, "
-                f"fallback {fig['fallback_frames']}, {fig['step_ms_median']:.2f} ms/step wall, "
+                f"fallback {fig['fallback_frames']}, contact re-solves {fig['contact_resolves']}, "
+                f"{fig['step_ms_median']:.2f} ms/step wall, "
                 f"{fig['step_cpu_ms_median']:.2f} CPU")
     passed = all(f["passed"] for c in out.values() for f in c.values())
     out["summary"] = {"passed": passed, "variant": variant, "small": small,
@@ -350,8 +354,9 @@ def to_markdown(res: dict) -> str:
              f"Overall: **{'PASS' if s['passed'] else 'FAIL'}**. Long run: {s['long_steps']} steps. "
              "Criteria: module docstring of contact_deform/dynamics/stability.py.", "",
              "| case | scene | pass | frames | max pen. [mm] | max abs(u) [mm] | recovered | fallback "
-             "| held | step ms wall (median / p99) | step ms CPU (median / p99) | notes |",
-             "|" + "---|" * 12]
+             "| held | contact re-solves | step ms wall (median / p99) | step ms CPU (median / p99) "
+             "| notes |",
+             "|" + "---|" * 13]
     for c in CASES:
         for sc, f in res.get(c, {}).items():
             notes = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in f.items()
@@ -360,6 +365,7 @@ def to_markdown(res: dict) -> str:
             lines.append(f"| {c} | {sc} | {'yes' if f['passed'] else 'NO'} | {f['frames']} | "
                          f"{f['max_penetration_mm']:.2f} | {f['max_contact_displacement_mm']:.2f} | "
                          f"{f['recovered_frames']} | {f['fallback_frames']} | {f['held_frames']} | "
+                         f"{f.get('contact_resolves', 0)} | "
                          f"{f['step_ms_median']:.2f} / {f['step_ms_p99']:.2f} | "
                          f"{f['step_cpu_ms_median']:.2f} / {f['step_cpu_ms_p99']:.2f} | {notes} |")
     return "\n".join(lines) + "\n"
