@@ -21,6 +21,8 @@ default:
   tether_frequency: 0.0     # [Hz] soft spring of every free handle to its rest (0 = off)
   field_linearised: true    # evaluate each field once per substep (with its Jacobian) and
                             # linearise it for the Newton iterations (false: every iterate)
+  use_fields: true          # evaluate the learned fields (false: subspace dynamics and contact
+                            # only; the node drops them while far behind the clock)
   field_points: nodes       # where the field runs: the tet nodes within reach, carried to the
                             # render surface by its embedding (what it was trained on; 6x
                             # fewer points on the hand), or "surface": every render vertex

@@ -439,3 +439,22 @@ def test_contact_samples_keep_the_area_and_one_vertex_per_bin():
     contact = sim._contact_stage(sim.q.copy(), sim.poses, True)
     assert sim.contact_mask[contact.active].all() and len(contact.active) > 0
     np.testing.assert_allclose(contact.k_a, sim.config.contact_stiffness * sim.contact_areas[contact.active])
+
+
+def test_use_fields_off_steps_as_a_simulator_without_fields():
+    """SimConfig.use_fields false: the learned fields are not evaluated; the step is the one
+    of a simulator without them (bit for bit), and it is not counted as a fallback."""
+    fld = RadialField(amp=0.08, sigma=0.03, gain=0.5, reach=0.045)
+    sc = embedded_box_scene()
+    off = Simulator(sc, {"ball": fld}, cfg(use_fields=False))
+    none = Simulator(sc, {"ball": None}, cfg())
+    on = Simulator(sc, {"ball": fld}, cfg())
+    for k in range(12):
+        pose = Pose(np.eye(3), [0.004, -0.003, 0.085 - 0.0015 * k])
+        for sim in (off, none, on):
+            sim.set_collider_pose("ball", pose)
+        a, b, c = off.step(), none.step(), on.step()
+        np.testing.assert_array_equal(a.vertices, b.vertices)
+        assert a.field_points == 0 and not a.fallback and a.ok
+    assert np.abs(c.vertices - a.vertices).max() > 1e-3  # the field displaces when it is on
+    assert c.field_points > 0 and off.stats["fallback"] == 0

@@ -250,3 +250,44 @@ def test_catch_up_coarsens_newton_only_while_behind_the_clock(jelly_sim):
     from contact_deform.errors import ConfigError
     with pytest.raises(ConfigError, match="catch_up_tolerance"):
         make_core(jelly_sim, catch_up_tolerance=1.0)
+
+
+def test_catch_up_drops_the_fields_only_when_far_behind_until_caught_up(jelly_sim):
+    """NodeConfig.catch_up_fieldless_lag: further behind than it, catch-up steps also leave
+    the learned fields out (SimConfig.use_fields false, counted) and keep them out until the
+    node is back within 2 dt (no switching on the way); a step without fields is not a
+    fallback."""
+    lag = 5 * DT * 1e-9  # [s]
+    core, _ = make_core(jelly_sim, catch_up_tolerance=1e-4, catch_up_fieldless_lag=lag)
+    seen = []
+    real_step = jelly_sim.step
+
+    def spy():
+        seen.append((jelly_sim.config.use_fields, jelly_sim.config.newton_step_tolerance))
+        res = real_step()
+        assert not res.fallback
+        return res
+
+    own = jelly_sim.config.newton_step_tolerance
+    jelly_sim.step = spy
+    try:
+        # lag before each step = now - (t0 + steps dt); t0 = T0
+        for now in (T0,  # first step: lag 0
+                    T0 + 5 * DT,  # lag 4 dt: level 1
+                    T0 + 8 * DT,  # lag 6 dt: level 2
+                    T0 + 8 * DT,  # lag 5 dt: still level 2 (until caught up)
+                    T0 + 8 * DT,  # lag 4 dt: still level 2
+                    T0 + 8 * DT,  # lag 3 dt: still level 2
+                    T0 + 8 * DT):  # lag 2 dt: caught up, the fields back
+            core.step(now)
+    finally:
+        del jelly_sim.step
+        jelly_sim.config = jelly_sim.config.replace(use_fields=True, newton_step_tolerance=own,
+                                                    contact_spacing=0.0)
+    assert [u for u, _ in seen] == [True, True, False, False, False, False, True]
+    assert [t for _, t in seen] == [own, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4, own]
+    assert core.counters["catch_up_fieldless_steps"] == 4 and core.counters["catch_up_steps"] == 5
+    core, _ = make_core(jelly_sim, catch_up_tolerance=1e-4, catch_up_fieldless_lag=0.0)
+    core.step(T0)
+    core.step(T0 + 20 * DT)  # far behind, but level 2 is off
+    assert jelly_sim.config.use_fields and "catch_up_fieldless_steps" not in core.counters

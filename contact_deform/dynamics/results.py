@@ -17,7 +17,8 @@ class StepResult:
     t: simulation time after the step [s]
     ok: the vertices are a valid simulation result (finite, plausible)
     recovered: the frame needed a retry with more substeps
-    fallback: the frame was solved without the learned fields, or held (then ok is False)
+    fallback: the frame was solved without the learned fields although config.use_fields
+        asked for them (a failed step's recovery), or held (then ok is False)
     step_seconds: wall time of step() [s]
     contacts: collider name -> ContactInfo
     max_displacement: largest learned contact displacement |u| this frame [m]

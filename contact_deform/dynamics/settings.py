@@ -31,6 +31,9 @@ class SimConfig:
     bone_spring_frequency: float = 60.0
     tether_frequency: float = 0.0
     field_linearised: bool = True
+    # the learned fields are evaluated (false: subspace dynamics and contact only; the node
+    # switches them off while far behind the clock, NodeConfig.catch_up_fieldless_lag)
+    use_fields: bool = True
     # where the learned fields are evaluated (issue 6): "nodes" -- at the tet nodes within
     # reach (the points the training targets live on), carried to the render vertices by the
     # barycentric embedding (u_s = E u_nodes, dx/dx_s likewise), or "surface" -- at every

@@ -237,7 +237,9 @@ class Simulator:
             self.q_target = self._target(self.angles)
             self._target_angles = self.angles.copy()
         state = (self.q.copy(), self.v.copy())
-        attempts = [(cfg.substeps, True, False), (cfg.substeps * cfg.recovery_substeps, True, True),
+        fields = bool(cfg.use_fields)
+        attempts = [(cfg.substeps, fields, False),
+                    (cfg.substeps * cfg.recovery_substeps, fields, True),
                     (cfg.substeps * cfg.recovery_substeps, False, True)]
         res = None
         self._start_q = state[0]
@@ -249,7 +251,7 @@ class Simulator:
                 break
         self.stats["steps"] += 1
         recovered = retry and res is not None
-        fallback = res is not None and not use_fields
+        fallback = res is not None and not use_fields and fields  # fields asked for, dropped
         if res is None:  # hold the last good state, at rest velocity; not ok
             self.q, self.v = state[0], np.zeros_like(state[1])
             self.stats["failed"] += 1

@@ -91,6 +91,9 @@ class NodeCore:
         if self._spacing is not None and cfg.catch_up_tolerance and cfg.catch_up_spacing > 0 \
                 and hasattr(sim, "contact_set"):
             sim.contact_set(max(cfg.catch_up_spacing, self._spacing))  # built now, not mid-run
+        self._use_fields = bool(sim.config.use_fields) if self._spacing is not None and \
+            hasattr(sim.config, "use_fields") else None
+        self._fieldless = False  # catch-up level 2 (see _catch_up)
         topics = cfg.collider_topics()
         unknown = sorted(set(topics) - set(sim.collider_names))
         if unknown:
@@ -298,26 +301,44 @@ class NodeCore:
         return out
 
     def _catch_up(self, now_ns: int) -> None:
-        """More than two steps behind the clock (the last state's stamp older than 2 dt), the
-        simulator solves to NodeConfig.catch_up_tolerance (a coarser Newton stop: under
-        0.1 mm) and puts its contact energy on rows about NodeConfig.catch_up_spacing apart
-        (SimConfig.contact_spacing) until it has caught up, so a burst of heavy contact costs
-        accuracy briefly instead of a clock skip (on the hand with both colliders pressing:
-        25% faster, the output within 0.84 mm of the full solve's). The clock here is the
-        caller's (offline processing never falls behind, so its outputs stay deterministic).
-        Counted as catch_up_steps."""
+        """A ladder of cheaper steps while the simulation is behind the clock (the last
+        state's stamp older than the step it is about to run), so a burst of heavy contact
+        costs accuracy briefly instead of a clock skip:
+
+        1. more than 2 dt behind: the simulator solves to NodeConfig.catch_up_tolerance (a
+           coarser Newton stop) and puts its contact energy on rows about
+           NodeConfig.catch_up_spacing apart (SimConfig.contact_spacing), until caught up.
+           Hand, both colliders pressing: 25% faster, the output within 0.84 mm of the full
+           solve's. Counted as catch_up_steps.
+        2. more than NodeConfig.catch_up_fieldless_lag behind: also without the learned fields
+           (SimConfig.use_fields; subspace dynamics and contact only) until caught up (back
+           within 2 dt; no switching back and forth on the way). Hand: 2.5x faster than 1,
+           the output within 2.3 mm. Counted as catch_up_fieldless_steps.
+
+        The clock here is the caller's (offline processing never falls behind, so its
+        outputs stay deterministic)."""
         tol = self.cfg.catch_up_tolerance
         if not tol or self._tolerance is None:
             return
-        behind = self.t0_ns is not None and now_ns - self.stamp_ns() > 2 * self.dt_ns
+        lag = now_ns - self.stamp_ns() if self.t0_ns is not None else 0
+        behind = lag > 2 * self.dt_ns
+        far = self.cfg.catch_up_fieldless_lag
+        if not behind:
+            self._fieldless = False
+        elif far > 0 and lag > far * 1e9:
+            self._fieldless = True
         want = {"newton_step_tolerance": max(tol, self._tolerance) if behind else self._tolerance}
         if self._spacing is not None:
             sp = self.cfg.catch_up_spacing
             want["contact_spacing"] = max(sp, self._spacing) if behind and sp > 0 else self._spacing
+        if self._use_fields is not None:
+            want["use_fields"] = self._use_fields and not self._fieldless
         if any(getattr(self.sim.config, k) != v for k, v in want.items()):
             self.sim.config = self.sim.config.replace(**want)
         if behind:
             self.count("catch_up_steps")
+        if self._fieldless:
+            self.count("catch_up_fieldless_steps")
 
     def _track(self, res) -> None:
         st = self.stats

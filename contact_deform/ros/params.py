@@ -39,6 +39,9 @@ class NodeConfig:
     catch_up_spacing: float = 6.0e-3    # [m] ... and put the contact energy on about one render
                                         # vertex per this spacing (SimConfig.contact_spacing;
                                         # 0 = the simulator's own setting throughout)
+    catch_up_fieldless_lag: float = 0.1  # [s] further behind than this, catch-up steps also
+                                        # leave the learned fields out (subspace dynamics and
+                                        # contact only) until caught up (0 = never)
     frame_id: str = "world"             # world frame: poses in any other frame are rejected
     colliders: list[str] = field(default_factory=lambda: ["cube"])  # "name" or "name=topic"
     joint_states_topic: str = "/joint_states"
@@ -67,7 +70,7 @@ class NodeConfig:
         for k in ("mesh_rate", "marker_rate", "contact_marker_rate", "diagnostics_rate",
                   "stale_timeout", "max_future", "max_collider_speed", "quat_tolerance",
                   "log_throttle", "input_lead", "max_lag", "catch_up_tolerance", "catch_up_spacing",
-                  "input_poll_rate"):
+                  "input_poll_rate", "catch_up_fieldless_lag"):
             v = getattr(self, k)
             if not (math.isfinite(v) and v >= 0):
                 bad.append(f"{k}={v!r} (expected >= 0)")
