@@ -30,6 +30,11 @@ def hand_sim():
 
 def make_core(sim, **kw):
     sim.reset()
+    # a core's catch-up changes the simulator's config while behind: every core here starts
+    # from the fixture's own settings
+    if not hasattr(sim, "_own_config"):
+        sim._own_config = sim.config
+    sim.config = sim._own_config
     logs = []
     cfg = NodeConfig(scene="jelly", variant="small", models="none",
                      colliders=["sphere", "star=/custom/star"], **kw)
