@@ -137,22 +137,6 @@ def _padded_matmul_add(Wi: np.ndarray, Wv: np.ndarray, P: np.ndarray, out: np.nd
         out += Wv[:, col, None] * P[Wi[:, col]]
 
 
-def _addmm(b: np.ndarray, x: np.ndarray, W: np.ndarray) -> np.ndarray:
-    """b + x W (numpy in, numpy out) by torch.addmm; x C-contiguous."""
-    return torch.addmm(torch.from_numpy(b), torch.from_numpy(x), torch.from_numpy(W)).numpy()
-
-
-def _mm(x: np.ndarray, W: np.ndarray) -> np.ndarray:
-    """x W by torch (numpy in, numpy out)."""
-    return torch.mm(torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(W)).numpy()
-
-
-def _tanh_(a: np.ndarray) -> np.ndarray:
-    """tanh in place (a C-contiguous); returns a."""
-    torch.from_numpy(a).tanh_()
-    return a
-
-
 def _as_csr(W, n_handles: int):
     """W as given, or a csr (k, H) of padded rows (idx (k, L), val (k, L))."""
     if not isinstance(W, tuple):
@@ -216,7 +200,6 @@ class FieldRuntime:
         self._hidden = [(g[f"hidden.{i}.weight"].T.astype(dtype), g[f"hidden.{i}.bias"].astype(dtype))
                         for i in range(len(model.hidden))]
         self._Wo = (g["out.weight"].T * nrm.r_std).astype(dtype)  # (w_last, 3)
-        self._WzT = np.ascontiguousarray(self._Wz.T)
         self._bo = (g["out.bias"] * nrm.r_std).astype(dtype)
         self._P = None
         self._cache = _Cache()
@@ -251,10 +234,8 @@ class FieldRuntime:
         """r (k,3) collider frame [m] and, if grad, drdz (k,3,3) (else None)."""
         if self._P is None:
             raise RuntimeError("FieldRuntime.evaluate before prepare()")
-        z = np.ascontiguousarray(z, self.dtype)
-        # the dense products through torch (its single-thread GEMM and tanh are ~1.4x
-        # numpy's at these shapes); the arrays share memory with the tensors
-        a = _addmm(self._b1, z, self._Wz)
+        z = np.asarray(z, self.dtype)
+        a = z @ self._Wz + self._b1
         if self.config.sparse and isinstance(W, tuple):  # padded rows (see padded_weights)
             _padded_matmul_add(W[0], W[1], self._Pz, a)  # sum_h w_h(X) A_h f_h
         elif self.config.sparse:
@@ -263,12 +244,12 @@ class FieldRuntime:
             a += W @ self._P  # sum_h w_h(X) A_h f_h: nnz(w(X)) x width per point
         else:
             a += self._P
-        h = _tanh_(a)
+        h = np.tanh(a, out=a)
         hs = [h]
         for Wl, bl in self._hidden:
-            h = _tanh_(_addmm(bl, h, Wl))
+            h = np.tanh(h @ Wl + bl)
             hs.append(h)
-        r = _addmm(self._bo, h, self._Wo)
+        r = h @ self._Wo + self._bo
         self._cache = _Cache(W, hs)
         if not grad:
             return r, None
@@ -293,7 +274,7 @@ class FieldRuntime:
     def _drdz(self, J1: np.ndarray) -> np.ndarray:
         """(k,3,3) dr/dz from J1 (3,k,w0) = dr/da1 (one GEMM, no einsum)."""
         c, k, w = J1.shape
-        return _mm(J1.reshape(c * k, w), self._WzT).reshape(c, k, 3).transpose(1, 0, 2)
+        return (J1.reshape(c * k, w) @ self._Wz.T).reshape(c, k, 3).transpose(1, 0, 2)
 
     def _back_to_first(self, sl=slice(None)) -> np.ndarray:
         """(3, k, w0): d r_c / d a1 for each output c at the points ``sl`` (a slice or
@@ -304,7 +285,7 @@ class FieldRuntime:
         g = self._Wo.T[:, None, :] * d[None]  # (3, k, w_last)
         for (Wl, _), hp in zip(reversed(self._hidden), reversed(hs[:-1])):
             c, k, w = g.shape
-            g = _mm(g.reshape(c * k, w), Wl.T).reshape(c, k, -1)
+            g = (g.reshape(c * k, w) @ Wl.T).reshape(c, k, -1)
             g *= (1.0 - hp * hp)[None]
         return g
 
