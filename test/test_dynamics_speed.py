@@ -224,6 +224,8 @@ def test_grouped_elastic_hessian_matches_one_gemm():
 
 
 def test_field_runtime_padded_weights_and_cached_drdz():
+    """Weights as csr, padded or dense rows give the same field and dr/dz; dr/dz from the
+    first pass's cache equals a gradient pass."""
     torch = pytest.importorskip("torch")
     from contact_deform.field.model import ContactField, FieldConfig, FieldRuntime
     from contact_deform.dynamics.simulator import _padded_rows
@@ -245,6 +247,10 @@ def test_field_runtime_padded_weights_and_cached_drdz():
         tol = 1e-12 if dt == np.float64 else 1e-6
         np.testing.assert_allclose(r1, r0, atol=tol)
         np.testing.assert_allclose(J1, J0, atol=tol)
+        # dense rows (Simulator._node_weights below DENSE_WEIGHT_HANDLES handles): the same
+        r2, J2 = rt.evaluate(z, np.ascontiguousarray(W.toarray(), dt), grad=True)
+        np.testing.assert_allclose(r2, r0, atol=tol)
+        np.testing.assert_allclose(J2, J0, atol=tol)
         rt.evaluate(z, (Wi, Wv.astype(dt)), grad=False)
         rows = np.array([3, 0, 17, 39])
         np.testing.assert_allclose(rt.drdz_at(rows), J0[rows], atol=tol)
@@ -458,3 +464,23 @@ def test_use_fields_off_steps_as_a_simulator_without_fields():
         assert a.field_points == 0 and not a.fallback and a.ok
     assert np.abs(c.vertices - a.vertices).max() > 1e-3  # the field displaces when it is on
     assert c.field_points > 0 and off.stats["fallback"] == 0
+
+
+def test_node_weights_are_dense_rows_for_few_handles_and_padded_for_many(monkeypatch):
+    """Simulator._node_weights: dense (m, H) rows in the runtime's dtype up to
+    DENSE_WEIGHT_HANDLES handles, padded (idx, val) rows above; both the subspace's weights."""
+    from contact_deform.dynamics import simulator as S
+
+    sc = embedded_box_scene()
+    sim = Simulator(sc, {"ball": None}, cfg())
+    fld = SimpleNamespace(accepts_padded_weights=True, dtype=np.float32)
+    idx = np.array([5, 0, 3])
+    Wd = sim._node_weights(fld, idx)
+    ref = sc.subspace.weights.toarray()[idx]
+    assert isinstance(Wd, np.ndarray) and Wd.dtype == np.float32 and Wd.shape == ref.shape
+    np.testing.assert_allclose(Wd, ref, atol=1e-7)
+    monkeypatch.setattr(S, "DENSE_WEIGHT_HANDLES", 0)
+    Wi, Wv = sim._node_weights(fld, idx)
+    back = np.zeros((3, sc.subspace.n_handles + 1))
+    np.add.at(back, (np.arange(3)[:, None], Wi), Wv)
+    np.testing.assert_allclose(back[:, :-1], ref, atol=1e-7)

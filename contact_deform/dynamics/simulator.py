@@ -58,6 +58,10 @@ def _padded_rows(A: sp.csr_matrix) -> tuple[np.ndarray, np.ndarray]:
     return idx, val
 
 
+# node weights as dense rows up to this many handles (Simulator._node_weights)
+DENSE_WEIGHT_HANDLES = 64
+
+
 class Simulator:
     """Subspace dynamics of one scene with per-collider learned contact fields.
 
@@ -550,11 +554,19 @@ class Simulator:
         return W
 
     def _node_weights(self, fld, idx: np.ndarray):
-        """The subspace weights of nodes idx in the field runtime's dtype: padded rows
-        (idx (m, L), val (m, L)) where the runtime takes them, else csr rows."""
+        """The subspace weights of nodes idx in the field runtime's dtype: dense rows (m, H)
+        for up to DENSE_WEIGHT_HANDLES handles (W P is then one GEMM: 3x scipy's csr kernel
+        at the duck's 29 handles, 15 nonzeros per node), else padded rows (idx (m, L),
+        val (m, L)) where the runtime takes them, else csr rows."""
         if not getattr(fld, "accepts_padded_weights", False):
             return self._weights_for(fld, nodes=True)[idx]
         dt = np.dtype(getattr(fld, "dtype", np.float64))
+        if self.subspace.n_handles <= DENSE_WEIGHT_HANDLES:
+            Wd = self._W_cast.get(("dense", dt))
+            if Wd is None:
+                Wd = self._W_cast[("dense", dt)] = np.ascontiguousarray(
+                    self.subspace.weights.toarray(), dt)
+            return Wd[idx]
         key = ("padded", dt)
         Wp = self._W_cast.get(key)
         if Wp is None:
