@@ -228,8 +228,13 @@ def test_inputs_are_polled_or_taken_by_a_callback_per_message(hand_sim, poll_rat
     real = h.node._on_pose
     h.node._on_pose = lambda accept, data: (calls.append(1), real(accept, data))
     try:
+        from contact_deform.ros.node import _Polled
+
         sub = h.node.subs[0][0]
-        assert h.ex.can_execute(sub) is (poll_rate == 0)
+        # polled: a group the executor never runs (it never enters the wait set)
+        assert isinstance(sub.callback_group, _Polled) is (poll_rate > 0)
+        if poll_rate > 0:
+            assert not h.ex.can_execute(sub)
         assert h.node.timer.timer_period_ns == pytest.approx(1e9 / max(poll_rate, 180.0), rel=1e-6)
         pub = h.peer.create_publisher(PoseStamped, "/contact_deform/cube/pose", SENSOR)
         assert h.wait(lambda: pub.get_subscription_count() > 0)
