@@ -14,7 +14,6 @@ contact_deform_node:
     input_poll_rate: 360.0          # [Hz] inputs polled at this rate; 0 = a callback per message
     max_lag: 0.25                   # [s] behind the clock by more: skip ahead (counted)
     catch_up_tolerance: 1.0e-4      # [m] over 2 steps behind: a coarser Newton stop until caught up
-    catch_up_spacing: 6.0e-3        # [m] ... and contact rows about this far apart (0 = off)
     catch_up_fieldless_lag: 0.1     # [s] further behind: ... and no learned fields (0 = never)
     frame_id: world
     colliders: ["cube"]             # "name" (topic /contact_deform/<name>/pose) or "name=topic"

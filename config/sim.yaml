@@ -39,6 +39,11 @@ default:
                             # keep every vertex. 0 = every vertex. Measured on the hand, two
                             # colliders: 4.2 mm gives -18% step time with both pressing, the
                             # same penetration, the output within 0.5 mm; left off by default
+  catch_up_spacing: 0.0     # [m] the contact_spacing while the node catches up with its clock
+                            # (ros NodeConfig.catch_up_tolerance); 0 = its own spacing. It
+                            # depends on the render density: on the coarse jelly (5-mm edges)
+                            # and the free duck 6 mm moves the output by up to 7 mm, so only
+                            # the hand (2.1-mm edges, 13k vertices) sets it, below
   contact_margin: 0.003     # [m] the contact rows: points within this of a collider plus how
                             # far the collider moved since the last substep, at most
                             # reach_margin; a solve moving a candidate that far finds the rows
@@ -59,3 +64,5 @@ scenes:
     damping_mass: 4.0
   hand:
     gravity: [0.0, 0.0, 0.0]
+    catch_up_spacing: 0.006 # two colliders pressing: 25% faster steps while catching up,
+                            # the output within 0.84 mm of every row's

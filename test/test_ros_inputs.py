@@ -213,11 +213,13 @@ def test_fuzz_joint_handler(hand_sim, names, pos):
 def test_catch_up_coarsens_newton_only_while_behind_the_clock(jelly_sim):
     """NodeConfig.catch_up_tolerance: more than two steps behind the clock a step solves to
     the coarser Newton tolerance (counted); on time it uses the simulator's own again. A
-    tolerance the simulator cannot take is refused at start. NodeConfig.catch_up_spacing
+    tolerance the simulator cannot take is refused at start. SimConfig.catch_up_spacing
     likewise thins the contact rows only while behind (their set built at start)."""
     own = jelly_sim.config.newton_step_tolerance
     own_sp = jelly_sim.config.contact_spacing
-    core, _ = make_core(jelly_sim, catch_up_tolerance=1e-4, catch_up_spacing=0.02)
+    make_core(jelly_sim)  # the fixture's own settings, kept by make_core
+    jelly_sim._own_config = jelly_sim.config.replace(catch_up_spacing=0.02)
+    core, _ = make_core(jelly_sim, catch_up_tolerance=1e-4)
     assert 0.02 in jelly_sim._contact_sets  # built at start, not in the first late step
     seen, seen_sp, rows = [], [], []
     real_step = jelly_sim.step
@@ -238,8 +240,8 @@ def test_catch_up_coarsens_newton_only_while_behind_the_clock(jelly_sim):
             core.step(now)
     finally:
         del jelly_sim.step
-        jelly_sim.config = jelly_sim.config.replace(newton_step_tolerance=own,
-                                                    contact_spacing=own_sp)
+        jelly_sim.config = jelly_sim._own_config = jelly_sim.config.replace(
+            newton_step_tolerance=own, contact_spacing=own_sp, catch_up_spacing=0.0)
     assert seen == [own, own, 1e-4, 1e-4, 1e-4, own] and core.counters["catch_up_steps"] == 3
     assert seen_sp == [own_sp, own_sp, 0.02, 0.02, 0.02, own_sp]
     n_all = len(jelly_sim.rest_vertices)

@@ -56,6 +56,9 @@ class SimConfig:
     # the field and the output still cover every vertex. 0: every vertex. The default
     # (tet-node) path only
     contact_spacing: float = 0.0
+    # the contact_spacing a catching-up node switches to (NodeConfig.catch_up_tolerance):
+    # per scene, as it depends on the render density (0: its own spacing throughout)
+    catch_up_spacing: float = 0.0
     taper_width: float = 0.006
     cubature_elements: int = 240
     cubature_poses: int = 8
@@ -78,6 +81,7 @@ class SimConfig:
             "reach_margin": self.reach_margin >= 0, "max_vertex_step": self.max_vertex_step > 0,
             "field_fade": self.field_fade >= 0, "contact_margin": self.contact_margin >= 0,
             "contact_spacing": self.contact_spacing >= 0,
+            "catch_up_spacing": self.catch_up_spacing >= 0,
             "recovery_substeps": self.recovery_substeps >= 1,
             "field_points": self.field_points in ("nodes", "surface"),
         }

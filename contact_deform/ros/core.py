@@ -85,12 +85,14 @@ class NodeCore:
                 cfg.catch_up_tolerance >= sim.config.max_newton_step:
             raise ConfigError(f"catch_up_tolerance={cfg.catch_up_tolerance!r} m: expected below "
                               f"the simulator's max_newton_step ({sim.config.max_newton_step!r} m)")
-        # ... and the contact spacing used while catching up (NodeConfig.catch_up_spacing)
+        # ... and the contact spacing used while catching up (SimConfig.catch_up_spacing,
+        # per scene: it depends on the render density)
         self._spacing = float(sim.config.contact_spacing) if self._tolerance is not None and \
-            hasattr(sim.config, "contact_spacing") else None
-        if self._spacing is not None and cfg.catch_up_tolerance and cfg.catch_up_spacing > 0 \
-                and hasattr(sim, "contact_set"):
-            sim.contact_set(max(cfg.catch_up_spacing, self._spacing))  # built now, not mid-run
+            hasattr(sim.config, "catch_up_spacing") else None
+        self._cu_spacing = float(sim.config.catch_up_spacing) if self._spacing is not None \
+            else 0.0
+        if self._cu_spacing > 0 and cfg.catch_up_tolerance and hasattr(sim, "contact_set"):
+            sim.contact_set(max(self._cu_spacing, self._spacing))  # built now, not mid-run
         self._use_fields = bool(sim.config.use_fields) if self._spacing is not None and \
             hasattr(sim.config, "use_fields") else None
         self._fieldless = False  # catch-up level 2 (see _catch_up)
@@ -307,13 +309,15 @@ class NodeCore:
 
         1. more than 2 dt behind: the simulator solves to NodeConfig.catch_up_tolerance (a
            coarser Newton stop) and puts its contact energy on rows about
-           NodeConfig.catch_up_spacing apart (SimConfig.contact_spacing), until caught up.
+           SimConfig.catch_up_spacing apart (its contact_spacing), until caught up.
            Hand, both colliders pressing: 25% faster, the output within 0.84 mm of the full
            solve's. Counted as catch_up_steps.
         2. more than NodeConfig.catch_up_fieldless_lag behind: also without the learned fields
            (SimConfig.use_fields; subspace dynamics and contact only) until caught up (back
            within 2 dt; no switching back and forth on the way). Hand: 2.5x faster than 1,
-           the output within 2.3 mm. Counted as catch_up_fieldless_steps.
+           the output within 2.3 mm (8 mm on the jelly and the duck, whose fields displace
+           more and whose steps are fast enough that this is a last resort). Counted as
+           catch_up_fieldless_steps.
 
         The clock here is the caller's (offline processing never falls behind, so its
         outputs stay deterministic)."""
@@ -329,7 +333,7 @@ class NodeCore:
             self._fieldless = True
         want = {"newton_step_tolerance": max(tol, self._tolerance) if behind else self._tolerance}
         if self._spacing is not None:
-            sp = self.cfg.catch_up_spacing
+            sp = self._cu_spacing
             want["contact_spacing"] = max(sp, self._spacing) if behind and sp > 0 else self._spacing
         if self._use_fields is not None:
             want["use_fields"] = self._use_fields and not self._fieldless

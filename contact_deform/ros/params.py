@@ -36,9 +36,6 @@ class NodeConfig:
     max_lag: float = 0.25               # [s] further behind the clock: skip ahead (counted)
     catch_up_tolerance: float = 1.0e-4  # [m] more than two steps behind the clock, steps solve
                                         # to this Newton step tolerance until caught up (0 = off)
-    catch_up_spacing: float = 6.0e-3    # [m] ... and put the contact energy on about one render
-                                        # vertex per this spacing (SimConfig.contact_spacing;
-                                        # 0 = the simulator's own setting throughout)
     catch_up_fieldless_lag: float = 0.1  # [s] further behind than this, catch-up steps also
                                         # leave the learned fields out (subspace dynamics and
                                         # contact only) until caught up (0 = never)
@@ -69,7 +66,7 @@ class NodeConfig:
             bad.append(f"sim_rate={self.sim_rate!r} (expected > 0)")
         for k in ("mesh_rate", "marker_rate", "contact_marker_rate", "diagnostics_rate",
                   "stale_timeout", "max_future", "max_collider_speed", "quat_tolerance",
-                  "log_throttle", "input_lead", "max_lag", "catch_up_tolerance", "catch_up_spacing",
+                  "log_throttle", "input_lead", "max_lag", "catch_up_tolerance",
                   "input_poll_rate", "catch_up_fieldless_lag"):
             v = getattr(self, k)
             if not (math.isfinite(v) and v >= 0):
