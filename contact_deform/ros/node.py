@@ -113,9 +113,10 @@ class ContactDeformNode(Node):
                 raw=True, callback_group=group), self._accept_joints, False))
             self._record_topic(t, "sensor_msgs/msg/JointState", "sensor")
         self._publish(cfg.topic("mesh/topology"), self.core.topology(), self._now())
-        # The clock: step k is due at t0 + (k + 1) dt. A timer at twice the sim rate runs due
-        # steps; a fresh pose runs the next step up to input_lead dt early, so the mesh
-        # follows the input with one step's latency instead of waiting for the tick.
+        # The clock: step k is due at t0 + (k + 1) dt. A timer at input_poll_rate (at least
+        # twice the sim rate) takes the polled inputs and runs due steps; a fresh pose runs
+        # the next step up to input_lead dt early, so the mesh follows the input with one
+        # step's latency instead of waiting for the next due time.
         self._lead_ns = int(cfg.input_lead * self.core.dt_ns)
         self._max_lag_ns = int(cfg.max_lag * 1e9)
         rate = max(2.0 * cfg.sim_rate, cfg.input_poll_rate)
