@@ -77,25 +77,21 @@ class NodeCore:
         self.wall_times = wall_times
         self._log = log or (lambda level, msg: None)
         self.dt_ns = int(round(1e9 / cfg.sim_rate))
-        # the simulator's own Newton step tolerance, and the coarser one used while catching
-        # up with the clock (NodeConfig.catch_up_tolerance; see step)
-        self._tolerance = float(getattr(sim.config, "newton_step_tolerance", 0.0)) \
-            if hasattr(sim, "config") else None
-        if self._tolerance is not None and cfg.catch_up_tolerance and \
-                cfg.catch_up_tolerance >= sim.config.max_newton_step:
-            raise ConfigError(f"catch_up_tolerance={cfg.catch_up_tolerance!r} m: expected below "
-                              f"the simulator's max_newton_step ({sim.config.max_newton_step!r} m)")
-        # ... and the contact spacing used while catching up (SimConfig.catch_up_spacing,
-        # per scene: it depends on the render density)
-        self._spacing = float(sim.config.contact_spacing) if self._tolerance is not None and \
-            hasattr(sim.config, "catch_up_spacing") else None
-        self._cu_spacing = float(sim.config.catch_up_spacing) if self._spacing is not None \
-            else 0.0
-        if self._cu_spacing > 0 and cfg.catch_up_tolerance and hasattr(sim, "contact_set"):
-            sim.contact_set(max(self._cu_spacing, self._spacing))  # built now, not mid-run
-        self._use_fields = bool(sim.config.use_fields) if self._spacing is not None and \
-            hasattr(sim.config, "use_fields") else None
-        self._fieldless = False  # catch-up level 2 (see _catch_up)
+        # the simulator's own settings and the two catch-up levels derived from them, built
+        # once (see _catch_up): 1. the coarser Newton stop (NodeConfig.catch_up_tolerance) and
+        # the scene's catch-up contact spacing (SimConfig.catch_up_spacing, per scene: it
+        # depends on the render density); 2. the same without the learned fields
+        own = sim.config
+        tol = cfg.catch_up_tolerance
+        if tol and tol >= own.max_newton_step:
+            raise ConfigError(f"catch_up_tolerance={tol!r} m: expected below "
+                              f"the simulator's max_newton_step ({own.max_newton_step!r} m)")
+        level1 = own.replace(newton_step_tolerance=max(tol, own.newton_step_tolerance))
+        if tol and own.catch_up_spacing > 0:
+            level1 = level1.replace(contact_spacing=max(own.catch_up_spacing, own.contact_spacing))
+            sim.contact_set(level1.contact_spacing)  # its rows built now, not mid-run
+        self._ladder = (own, level1, level1.replace(use_fields=False))
+        self._fieldless = False  # on level 2 (see _catch_up)
         topics = cfg.collider_topics()
         unknown = sorted(set(topics) - set(sim.collider_names))
         if unknown:
@@ -321,8 +317,7 @@ class NodeCore:
 
         The clock here is the caller's (offline processing never falls behind, so its
         outputs stay deterministic)."""
-        tol = self.cfg.catch_up_tolerance
-        if not tol or self._tolerance is None:
+        if not self.cfg.catch_up_tolerance:
             return
         lag = now_ns - self.stamp_ns() if self.t0_ns is not None else 0
         behind = lag > 2 * self.dt_ns
@@ -331,14 +326,9 @@ class NodeCore:
             self._fieldless = False
         elif far > 0 and lag > far * 1e9:
             self._fieldless = True
-        want = {"newton_step_tolerance": max(tol, self._tolerance) if behind else self._tolerance}
-        if self._spacing is not None:
-            sp = self._cu_spacing
-            want["contact_spacing"] = max(sp, self._spacing) if behind and sp > 0 else self._spacing
-        if self._use_fields is not None:
-            want["use_fields"] = self._use_fields and not self._fieldless
-        if any(getattr(self.sim.config, k) != v for k, v in want.items()):
-            self.sim.config = self.sim.config.replace(**want)
+        want = self._ladder[2 if self._fieldless else 1 if behind else 0]
+        if self.sim.config is not want:
+            self.sim.config = want
         if behind:
             self.count("catch_up_steps")
         if self._fieldless:
