@@ -88,7 +88,7 @@ def test_replay_sends_every_input_in_order_restamped(tmp_path):
     rx = {"/p": [], "/j": []}
 
     def on(topic):
-        return lambda data: rx[topic].append((time.perf_counter_ns(), data))
+        return rx[topic].append
 
     deep = QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT)  # keep every sample
     node.create_subscription(PoseStamped, "/p", on("/p"), deep, raw=True)
@@ -112,12 +112,12 @@ def test_replay_sends_every_input_in_order_restamped(tmp_path):
     assert out.returncode == 0, out.stderr
     m = re.search(r"sent (\d+) messages; timing error p50 ([\d.]+) ms, p99 ([\d.]+) ms", out.stdout)
     assert m and int(m.group(1)) == len(times) + len(times[::5])
-    xs = [parse_pose_stamped(d).position[0] for _, d in rx["/p"]]
+    xs = [parse_pose_stamped(d).position[0] for d in rx["/p"]]
     missing = sorted(set(range(len(times))) - {int(round(x * 1e3)) for x in xs})
     assert missing == [], f"lost {missing}"  # nothing lost
     assert np.allclose(xs, np.arange(len(times)) * 1e-3)  # in order
     # restamped at send time: stamps follow the arrival clock, not the recording's
-    stamps = np.array([parse_pose_stamped(d).stamp_ns for _, d in rx["/p"]])
+    stamps = np.array([parse_pose_stamped(d).stamp_ns for d in rx["/p"]])
     assert np.all(np.diff(stamps) > 0) and stamps[0] > times[-1]
 
 
