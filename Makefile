@@ -33,8 +33,12 @@ demo: $(STAMP)
 # commands beside it (.cmd.txt). GEN_<name> are the generator flags each model was made with.
 GEN_jelly_sphere := --scene jelly --collider sphere --configurations 5 --locations 24 --rotations 2 --depths 3
 GEN_jelly_star := --scene jelly --collider star --configurations 5 --locations 16 --rotations 2 --depths 3
-GEN_duck_sphere := --scene duck --collider sphere --configurations 8 --locations 10 --rotations 1 --depths 3
-GEN_duck_fingertip := --scene duck --collider fingertip --configurations 8 --locations 10 --rotations 1 --depths 3
+# duck + sphere: 40 contact locations (a location whose handles saw no training contact is
+# what the held-out samples test), the shared first-layer block, validation by location
+TRAIN_duck_sphere := --shared-handles --val-by location
+GEN_duck_sphere := --scene duck --collider sphere --configurations 3 --locations 40 --rotations 1 --depths 2
+TRAIN_duck_fingertip := --shared-handles --val-by location
+GEN_duck_fingertip := --scene duck --collider fingertip --configurations 3 --locations 40 --rotations 1 --depths 2
 TRAIN_hand_cube := --outlier-ratio 3
 GEN_hand_cube := --scene hand --collider cube --configurations 1 --locations 40 --rotations 2 --depths 3
 TRAIN_hand_sphere := --outlier-ratio 3

@@ -5,7 +5,9 @@ the training data, off the training set; three modes, see ``heldout_settings``).
 
 Methods (one interface: ``fn(sample) -> (x_s (n,3), u (n,3))`` world frame, all tet nodes):
 contact_centric (the checkpoint), dense (Eq. 3, no W(X)), object_space (Romero et al. 2021),
-subspace_only (u = 0) and full_fem (the ground truth u_gt = R r, its recorded solve time).
+subspace_only (u = 0), sdf_projection (no learning: every node inside the collider moved to
+its surface, u = -phi grad phi where phi < 0; the floor a learned field has to beat) and
+full_fem (the ground truth u_gt = R r, its recorded solve time).
 Per held-out sample: relative error ||u - u_gt|| / ||u_gt|| over nodes, the largest nodal
 error, and the penetration left at the surface nodes (most negative sdf of x_s + u).
 Time per evaluation: x = x_s + u at every node from (q, collider pose), one thread,
@@ -30,7 +32,8 @@ from .geometry import Pose
 from .heldout import (HELDOUT_MODES, HELDOUT_TEXT, heldout_gaps, heldout_plan,  # noqa: F401
                       heldout_settings, make_heldout, plan_tasks)  # (re-exported)
 
-METHODS = ("contact_centric", "object_space", "dense", "subspace_only", "full_fem")
+METHODS = ("contact_centric", "object_space", "dense", "subspace_only", "sdf_projection",
+           "full_fem")
 # a held-out sample whose FEM displacement stays below this everywhere had no contact [m]
 NO_CONTACT = 1e-6
 REQUIRED = ("relative_error_mean", "relative_error_p95", "max_error_mm", "ms_per_eval")
@@ -90,6 +93,19 @@ class _Field:
             r, _ = self.rt.evaluate(z[live], self.W[live])
             u[live] = r @ R.T
         return xs, u
+
+
+class _Projection:
+    """No learning: the nodes of x_s inside the collider moved along the signed distance's
+    gradient onto its surface, u = -phi grad phi where phi < 0 (world frame), 0 elsewhere."""
+
+    def __init__(self, subspace, collider):
+        self.sub, self.col = subspace, collider
+
+    def __call__(self, s):
+        xs = self.sub.deform(s["q"])
+        phi, g = self.col.sdf_world(Pose(np.asarray(s["R"]), np.asarray(s["t"])), xs)
+        return xs, np.where(phi[:, None] < 0.0, -phi[:, None] * g, 0.0)
 
 
 class _Object:
@@ -152,22 +168,36 @@ def score(fn, samples: list[dict], scene, collider, timed: bool = True) -> dict:
     return out
 
 
-def _train_cfg(es: EvalSettings):
+# the training choices of the evaluated checkpoint that the fields trained here copy
+# (the dense ablation, the network sizes, the configuration sweep): same recipe, quick length
+RECIPE_KEYS = ("shared_handles", "specific_decay", "val_by", "outlier_ratio")
+
+
+def model_recipe(meta: dict | None) -> dict:
+    """The RECIPE_KEYS of a checkpoint's recorded training config (absent keys: defaults)."""
+    tc = (meta or {}).get("train_config") or {}
+    return {k: tc[k] for k in RECIPE_KEYS if k in tc}
+
+
+def _train_cfg(es: EvalSettings, recipe: dict | None = None):
     from .field.train import TrainConfig
 
     raw = read_yaml("train.yaml")
     tc = from_dict(TrainConfig, raw.get("train", {}), "train.yaml:train")
     return dataclasses.replace(tc, epochs=es.epochs, patience=es.patience, progress=False,
-                               max_steps_per_epoch=es.max_steps_per_epoch, seed=es.seed), raw
+                               max_steps_per_epoch=es.max_steps_per_epoch, seed=es.seed,
+                               **(recipe or {})), raw
 
 
-def train_contact(samples, scene, fcfg, es: EvalSettings, collider: str):
-    """(FieldRuntime, metrics) of a field trained here on ``samples`` (quick settings)."""
+def train_contact(samples, scene, fcfg, es: EvalSettings, collider: str,
+                  recipe: dict | None = None):
+    """(FieldRuntime, metrics) of a field trained here on ``samples`` (quick settings,
+    the evaluated model's ``recipe``)."""
     from .field.features import field_frame
     from .field.model import FieldRuntime
     from .field.train import train_field
 
-    tc, _ = _train_cfg(es)
+    tc, _ = _train_cfg(es, recipe)
     fcfg = dataclasses.replace(fcfg, n_handles=scene.subspace.n_handles)
     frame = field_frame(scene.colliders[collider])
     res = train_field(samples, scene.mesh, scene.subspace, fcfg, tc, frame=frame)
@@ -200,6 +230,7 @@ class Inputs:
     heldout_dir: Path
     checkpoints: dict = field(default_factory=dict)  # method -> checkpoint path
     info: dict = field(default_factory=dict)
+    recipe: dict = field(default_factory=dict)  # the model's training choices (model_recipe)
 
 
 def _pick_render(samples: list[dict], k: int) -> list[int]:
@@ -272,7 +303,7 @@ def _methods(inp: Inputs, es: EvalSettings, log):
         log(f"evaluate: training the {name} baseline on {len(inp.train)} samples")
         if name == "dense":  # the same network without W(X) (Eq. 3)
             rt, m = train_contact(inp.train, scene, dataclasses.replace(fcfg, sparse=False), es,
-                                  inp.collider)
+                                  inp.collider, inp.recipe)
             fns[name] = _Field(rt, sub)
         else:
             model, m = train_object(inp.train, scene, es)
@@ -281,6 +312,8 @@ def _methods(inp: Inputs, es: EvalSettings, log):
         trained[name] = {"seconds": m.get("seconds"), "best_epoch": m.get("best_epoch")}
     fns["subspace_only"] = _Zero(sub)
     sources["subspace_only"] = "u = 0"
+    fns["sdf_projection"] = _Projection(sub, scene.colliders[inp.collider])
+    sources["sdf_projection"] = "u = -phi grad phi inside the collider (no learning)"
     return fns, sources, trained, fcfg
 
 
@@ -329,7 +362,7 @@ def _network_sizes(inp: Inputs, fcfg, cc: dict, es: EvalSettings, log) -> list[d
             continue
         log(f"evaluate: training contact-centric widths {widths}")
         rt, _ = train_contact(inp.train, scene, dataclasses.replace(fcfg, widths=widths), es,
-                              inp.collider)
+                              inp.collider, inp.recipe)
         sc = score(_Field(rt, scene.subspace), inp.heldout, scene, col)
         sizes.append({"widths": list(widths), "source": "trained by evaluate.py",
                       **{k: sc[k] for k in keys}})
@@ -349,7 +382,7 @@ def _error_vs_configurations(inp: Inputs, fcfg, es: EvalSettings, log) -> dict |
         keep = set(cfg_ids[:c])  # config_index is the furthest-point order
         sel = [s for s in inp.train if int(s["config_index"]) in keep]
         log(f"evaluate: {c} training configuration(s), {len(sel)} samples")
-        rt, _ = train_contact(sel, scene, fcfg, es, inp.collider)
+        rt, _ = train_contact(sel, scene, fcfg, es, inp.collider, inp.recipe)
         om, _ = train_object(sel, scene, es)
         for name, fn in (("contact_centric", _Field(rt, scene.subspace)),
                          ("object_space", _Object(om, scene.subspace))):
@@ -368,7 +401,8 @@ def evaluate(inp: Inputs, out: str | Path, es: EvalSettings, log=print) -> dict:
         raise DataError(f"{inp.heldout_dir}: no converged held-out samples to evaluate on")
     fns, sources, trained, fcfg = _methods(inp, es, log)
     methods = {}
-    for name in ("contact_centric", "object_space", "dense", "subspace_only"):  # one thread,
+    for name in ("contact_centric", "object_space", "dense", "subspace_only",
+                 "sdf_projection"):  # one thread,
         methods[name] = {**score(fns[name], inp.heldout, scene, col), "source": sources[name]}
         log(f"evaluate: {name}: {methods[name]['relative_error_mean']:.3f} mean relative "
             f"error, {methods[name]['ms_per_eval']:.2f} ms")  # side by side, same samples

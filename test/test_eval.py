@@ -66,6 +66,9 @@ def test_reference_methods_and_ours(pipeline):
     assert m["contact_centric"]["relative_error_mean"] < m["subspace_only"]["relative_error_mean"]
     # u = 0 leaves the whole depth as penetration; the FEM solution (penalty) less
     assert m["full_fem"]["penetration_mm"] < m["subspace_only"]["penetration_mm"]
+    # the geometric projection puts every node that was inside onto the collider's surface
+    assert m["sdf_projection"]["penetration_mm"] < 1e-6
+    assert 0.0 < m["sdf_projection"]["relative_error_mean"] < 1.0
 
 
 def _assert_new_configurations(scene, tp, hp):
@@ -202,3 +205,18 @@ def test_score_leaves_samples_without_contact_out_of_the_relative_error():
     assert out["samples_without_contact"] == 1
     assert out["relative_error_mean"] == pytest.approx(0.5, rel=1e-12)
     assert out["max_error_mm"] == pytest.approx(1e3 * np.linalg.norm(0.5 * gt, axis=1).max())
+
+
+def test_fields_trained_for_the_report_follow_the_models_recipe():
+    """The dense ablation, the network sizes and the configuration sweep are trained with
+    the evaluated checkpoint's own choices (shared block, validation groups, outliers)."""
+    meta = {"train_config": {"shared_handles": True, "val_by": "location", "lr": 5.0,
+                             "outlier_ratio": 3.0}}
+    recipe = ev.model_recipe(meta)
+    assert recipe == {"shared_handles": True, "val_by": "location", "outlier_ratio": 3.0}
+    tc, _ = ev._train_cfg(ev.EvalSettings(epochs=3, patience=2), recipe)
+    assert tc.shared_handles and tc.val_by == "location" and tc.outlier_ratio == 3.0
+    assert tc.epochs == 3 and tc.patience == 2 and tc.lr != 5.0  # the length stays quick
+    assert ev.model_recipe({}) == {} and ev.model_recipe(None) == {}
+    plain, _ = ev._train_cfg(ev.EvalSettings(), {})
+    assert not plain.shared_handles and plain.val_by == "auto"

@@ -321,3 +321,51 @@ def test_relative_sample_weights_are_capped_for_grazing_contacts():
     assert w[3] / w[0] == pytest.approx(16.0, rel=1e-9)  # 1 / 0.25^2, not 1e4
     w = build_data(smp, mesh, sub, TrainConfig(weight_floor=0.0)).sample_weight
     assert w[3] / w[0] == pytest.approx(1e4, rel=1e-6)
+
+
+def test_shared_handle_block_folds_into_the_plain_eq4_field():
+    """Training-time A_h = S + B_h (ContactField.add_shared_block): folding S into every A_h
+    leaves the output unchanged, and the saved state is the plain field's."""
+    mesh, sub = toy_subspace()
+    m = random_field(sub.n_handles, True)
+    plain_keys = set(m.state_dict())
+    m.add_shared_block()
+    with torch.no_grad():
+        m.handle_weight.normal_(0.0, 0.3, generator=torch.Generator().manual_seed(4))
+        m.handle_shared.normal_(0.0, 0.5, generator=torch.Generator().manual_seed(5))
+    assert "handle_shared" in m.state_dict()
+    rng = np.random.default_rng(3)
+    q = sub.rest_state() + rng.normal(size=sub.n_dof) * 0.02
+    R, t = pose()
+    z = torch.tensor((sub.deform(q) - t) @ R, dtype=torch.float32)
+    rel = torch.tensor(relative_frames(sub.frames(q), R, t), dtype=torch.float32)
+    W = torch.tensor(sub.weights.toarray(), dtype=torch.float32)
+    with torch.no_grad():
+        before = m(z, rel, W).numpy()
+        # the shared block is a real part of the output (not a no-op)
+        A = m.handle_weight.clone()
+        assert np.abs(before).max() > 1e-3
+        m.fold_shared_block()
+        after = m(z, rel, W).numpy()
+    assert set(m.state_dict()) == plain_keys
+    np.testing.assert_allclose(after, before, atol=1e-6 * np.abs(before).max(), rtol=0)
+    assert not torch.allclose(m.handle_weight, A)
+    rt = FieldRuntime(m, dtype=np.float64)
+    rt.prepare(sub.frames(q), R, t)
+    r, _ = rt.evaluate(z.double().numpy(), sub.weights)
+    np.testing.assert_allclose(r, before, atol=1e-5 * np.abs(before).max(), rtol=0)
+
+
+def test_shared_means_pool_every_handle_of_one_kind():
+    from contact_deform.field.features import shared_means
+
+    rng = np.random.default_rng(8)
+    kinds = np.array([0, 1, 0, 0, 1])
+    rel = rng.normal(size=(6, 5, 12)) + np.arange(5)[None, :, None]
+    m = shared_means(rel, kinds)
+    np.testing.assert_allclose(m[[0, 2, 3]], np.broadcast_to(rel[:, [0, 2, 3]].mean((0, 1)), (3, 12)))
+    np.testing.assert_allclose(m[[1, 4]], np.broadcast_to(rel[:, [1, 4]].mean((0, 1)), (2, 12)))
+    nrm = Normalisation.fit(rng.normal(size=(20, 3)), rel, rng.normal(size=(20, 3)), kinds)
+    np.testing.assert_allclose(nrm.rel_mean, m)
+    np.testing.assert_allclose(Normalisation.fit(rng.normal(size=(20, 3)), rel,
+                                                 rng.normal(size=(20, 3))).rel_mean, rel.mean(0))

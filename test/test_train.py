@@ -216,6 +216,10 @@ def test_cli_trains_from_a_sample_directory_and_records_the_command(tmp_path, mo
     assert main(["--data", str(data), "--out", str(tmp_path / "d.pt"), "--epochs", "1",
                  "--method", "dense", "--no-progress"]) == 0
     assert not load_field(tmp_path / "d.pt", scene).config.sparse
+    assert main(["--data", str(data), "--out", str(tmp_path / "s.pt"), "--epochs", "2",
+                 "--shared-handles", "--val-by", "location", "--no-progress"]) == 0
+    meta = load_field(tmp_path / "s.pt", scene).meta
+    assert meta["train_config"]["shared_handles"] and meta["train_config"]["val_by"] == "location"
     scene.digest = lambda: "beef"  # the scene changed since the samples were made
     assert main(["--data", str(data), "--out", str(tmp_path / "x.pt"), "--no-progress"]) == 2
     assert not (tmp_path / "x.pt").exists()
@@ -230,3 +234,23 @@ def test_drop_outliers_keeps_samples_within_the_ratio():
     assert [float(s["r"].max()) for s in kept] == [0.005, 0.02]
     with pytest.raises(ValueError):
         drop_outliers(samples, 0.1)
+
+
+def test_shared_blocks_and_location_validation_recover_the_analytic_field():
+    """The shared first-layer block (TrainConfig.shared_handles) fits the same analytic field,
+    validates on held-out contact locations (val_by="location"), and saves a plain field."""
+    mesh, sub = toy_subspace()
+    train = synthetic_samples(mesh, sub, 4, 50, seed=1)
+    cfg = TrainConfig(**{**FAST, "shared_handles": True, "val_by": "location"})
+    res = train_field(train, mesh, sub, FieldConfig(sub.n_handles, (32, 32)), cfg)
+    assert "handle_shared" not in res.model.state_dict()
+    nodes = np.array([s["contact_node"] for s in train])
+    assert res.metrics["n_val_samples"] + res.metrics["n_train_samples"] == len(train)
+    d = build_data(train, mesh, sub, cfg)
+    np.testing.assert_array_equal(d.groups, nodes)  # groups: the contact locations
+    held_out = synthetic_samples(mesh, sub, 2, 10, seed=2)
+    pred = FieldPredictor(FieldRuntime(res.model), sub)
+    err = rel_l2([pred.predict(s) for s in held_out], held_out)
+    assert err < 0.05, err
+    with pytest.raises(Exception, match="val_by"):
+        build_data(train, mesh, sub, TrainConfig(val_by="rotation"))

@@ -71,7 +71,7 @@ def _settings(a):
 
 def build_inputs(a, es, log=print):
     """Scene, model, training subset and held-out samples from the arguments."""
-    from ..evaluate import Inputs
+    from ..evaluate import Inputs, model_recipe
     from ..heldout import heldout_gaps, make_heldout, seen_configurations
     from ..field.checkpoint import read_checkpoint
     from ..field.data import SampleSet
@@ -122,9 +122,10 @@ def build_inputs(a, es, log=print):
             "heldout_excluded_training_configurations": seen,
             "heldout_excluded_samples": n_conv - len(heldout),
             "heldout_not_converged": len(held) - n_conv,
-            "heldout_failed_recorded": len(held.failed())}
+            "heldout_failed_recorded": len(held.failed()),
+            "trained_here_recipe": model_recipe(meta)}
     return Inputs(scene, collider, model, train, Path(data), heldout, held_dir,
-                  {"dense": a.dense, "object_space": a.object_space}, info)
+                  {"dense": a.dense, "object_space": a.object_space}, info, model_recipe(meta))
 
 
 def main(argv=None) -> int:

@@ -44,6 +44,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seed", type=int)
     p.add_argument("--outlier-ratio", type=float,
                    help="leave out samples whose max |r| exceeds this x their depth (0: none)")
+    p.add_argument("--shared-handles", action="store_true",
+                   help="train the first layer's handle blocks as one shared block plus small "
+                        "per-handle ones (TrainConfig.shared_handles; saved as the plain field)")
+    p.add_argument("--val-by", choices=("auto", "configuration", "location"),
+                   help="validation groups (default: config, auto)")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
 
@@ -76,8 +81,11 @@ def main(argv=None) -> int:
         tcfg = from_dict(TrainConfig, raw.get("train", {}), "train.yaml:train")
         ocfg = from_dict(ObjectSpaceConfig, raw.get("object_space", {}), "train.yaml:object_space")
         over = {k: v for k, v in (("epochs", args.epochs), ("device", args.device),
-                                  ("seed", args.seed), ("outlier_ratio", args.outlier_ratio))
+                                  ("seed", args.seed), ("outlier_ratio", args.outlier_ratio),
+                                  ("val_by", args.val_by))
                 if v is not None}
+        if args.shared_handles:
+            over["shared_handles"] = True
         if args.no_progress:
             over["progress"] = False
         tcfg = dataclasses.replace(tcfg, **over)

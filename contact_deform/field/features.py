@@ -112,6 +112,21 @@ def _block_std(rel: np.ndarray) -> np.ndarray:
                            np.broadcast_to(_pooled_std(c[..., 9:], 1), (H, 3))], axis=1)
 
 
+def shared_means(rel: np.ndarray, kinds: np.ndarray) -> np.ndarray:
+    """(H, 12) per-entry means of rel (S, H, 12) over the samples and over all handles of the
+    same kind. With per-handle means, w_h(X) (rel_h - mean_h) carries a per-handle offset
+    that depends on where the training contacts happened to be, and a contact elsewhere
+    puts it out of range; with one mean per kind, the normalised translation entries are the
+    handle's position relative to the collider on one scale for every handle."""
+    rel = np.asarray(rel, np.float64)
+    kinds = np.asarray(kinds)
+    out = np.empty(rel.shape[1:])
+    for k in np.unique(kinds):
+        m = kinds == k
+        out[m] = rel[:, m].mean(axis=(0, 1))
+    return out
+
+
 @dataclass
 class Normalisation:
     """Input / output scaling (saved in the checkpoint; see ``fit``).
@@ -130,12 +145,18 @@ class Normalisation:
     r_std: np.ndarray
 
     @classmethod
-    def fit(cls, z: np.ndarray, rel: np.ndarray, r: np.ndarray) -> "Normalisation":
-        """From training points z (P, 3), per-sample relative frames rel (S, H, 12), targets r (P, 3)."""
+    def fit(cls, z: np.ndarray, rel: np.ndarray, r: np.ndarray,
+            kinds: np.ndarray | None = None) -> "Normalisation":
+        """From training points z (P, 3), per-sample relative frames rel (S, H, 12), targets r (P, 3).
+
+        kinds: (H,) handle kinds. Given, the relative-frame means are shared by all handles
+        of one kind (``shared_means``), so that a handle's normalised input means the same
+        thing whichever handle it is (needed by the shared first-layer block, train.py)."""
         r_rms = np.sqrt(np.mean(np.asarray(r, np.float64) ** 2, axis=0))
         r_rms = np.where(r_rms > 1e-12, r_rms, max(float(r_rms.max()), 1e-6))
         rel = np.asarray(rel, np.float64)
-        return cls(np.zeros(3), contact_scale(z, r), rel.mean(axis=0), _block_std(rel), r_rms)
+        mean = rel.mean(axis=0) if kinds is None else shared_means(rel, kinds)
+        return cls(np.zeros(3), contact_scale(z, r), mean, _block_std(rel), r_rms)
 
     def to_dict(self) -> dict:
         return {k: np.asarray(getattr(self, k), np.float64).tolist() for k in

@@ -96,11 +96,35 @@ class ContactField(nn.Module):
         if fn.dim() == 2:
             fn = fn.expand(zn.shape[0], H, 12)
         feat = fn * W[:, :, None] if self.config.sparse else fn
-        a = self.z_layer(zn) + feat.reshape(-1, 12 * H) @ self.handle_weight.reshape(12 * H, w0)
+        A = self.handle_weight
+        if getattr(self, "handle_shared", None) is not None:
+            A = A + self.handle_shared  # training-time only (``add_shared_block``)
+        a = self.z_layer(zn) + feat.reshape(-1, 12 * H) @ A.reshape(12 * H, w0)
         h = torch.tanh(a)
         for lin in self.hidden:
             h = torch.tanh(lin(h))
         return self.out(h)
+
+    def add_shared_block(self) -> None:
+        """Training-time reparameterisation of the first layer's handle blocks:
+        A_h = S + B_h, one block S (12, w0) shared by every handle plus B_h per handle
+        (held small by the trainer's ``specific_decay``). With W(X) summing to one, S sees
+        the point's weight-averaged relative handle frame: what a contact looks like is
+        learnt once for the whole object, and a contact location whose handles saw no
+        training contact still gets it. ``fold_shared_block`` writes S into every A_h, so
+        the saved network and the run time are the plain Eq. 4 field."""
+        w0 = self.config.widths[0]
+        self.handle_weight.data.mul_(0.0)
+        self.handle_shared = nn.Parameter(
+            torch.empty(12, w0, device=self.handle_weight.device).uniform_(
+                -1.0 / math.sqrt(12.0), 1.0 / math.sqrt(12.0)))
+
+    def fold_shared_block(self) -> None:
+        if getattr(self, "handle_shared", None) is not None:
+            with torch.no_grad():
+                self.handle_weight.add_(self.handle_shared)
+            del self.handle_shared
+            self.handle_shared = None
 
     def forward(self, z: torch.Tensor, rel: torch.Tensor, W: torch.Tensor | None) -> torch.Tensor:
         zn = (z - self.z_mean) / self.z_std

@@ -47,6 +47,15 @@ class TrainConfig:
     # the report set u = 0): the smallest radius holding this share of every training
     # sample's sum |r|^2 (the largest over samples). 1.0: the farthest near-contact node.
     reach_energy: float = 0.99
+    # The first layer's handle blocks as one shared block plus small per-handle ones
+    # (ContactField.add_shared_block); specific_decay: L2 weight on the per-handle parts
+    # (sum of squares, in units of the loss). Off: independent blocks (the plain Eq. 4 fit).
+    shared_handles: bool = False
+    specific_decay: float = 1e-3
+    # Validation groups: "auto" (object configurations, or contact locations when there is
+    # one configuration), "configuration" or "location" (held-out contact locations, what
+    # the evaluation's held-out samples also change).
+    val_by: str = "auto"
     seed: int = 0
     device: str = "auto"  # auto: cuda if available, else cpu
     progress: bool = True
@@ -149,7 +158,11 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
         return Points(*(np.concatenate([p[i] for p in parts]) for i in range(4)))
 
     cfgs, locs = np.array(cfgs), np.array(locs)
-    groups = cfgs if len(np.unique(cfgs)) > 1 else locs
+    if cfg.val_by not in ("auto", "configuration", "location"):
+        raise DataError(f"TrainConfig.val_by must be auto | configuration | location, "
+                        f"found {cfg.val_by!r}")
+    groups = locs if cfg.val_by == "location" or (
+        cfg.val_by == "auto" and len(np.unique(cfgs)) < 2) else cfgs
     W = subspace.weights.toarray()
     msq = np.maximum(np.array(msq), 1e-12 * max(max(msq), 1e-30))
     # a floor on the weight's denominator: a grazing contact (a cube's corner between nodes)
@@ -276,8 +289,11 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
     val_s = split_groups(data.groups, cfg.val_fraction, cfg.seed)
     tr_s = ~val_s
     trn = data.nodes.sid
-    norm = Normalisation.fit(data.nodes.z[tr_s[trn]], data.rel[tr_s], data.nodes.r[tr_s[trn]])
+    norm = Normalisation.fit(data.nodes.z[tr_s[trn]], data.rel[tr_s], data.nodes.r[tr_s[trn]],
+                             subspace.kinds if cfg.shared_handles else None)
     model = ContactField(field_config, norm).to(dev)
+    if cfg.shared_handles:
+        model.add_shared_block()
     Ttr = _Tensors(data, tr_s, norm, dev)
     Tva = _Tensors(data, val_s, norm, dev) if val_s.any() else None
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -306,8 +322,11 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
             sel_e = (torch.as_tensor(rng.integers(0, Ttr.n_edges, be), device=dev)
                      if be else None)
             terms = loss_terms(model, Ttr, sel_n, sel_e, cfg.edge_weight)
+            loss = terms["total"]
+            if cfg.shared_handles and cfg.specific_decay > 0:
+                loss = loss + cfg.specific_decay * (model.handle_weight ** 2).sum()
             opt.zero_grad(set_to_none=True)
-            terms["total"].backward()
+            loss.backward()
             opt.step()
             for key in sums:
                 sums[key] += float(terms[key].detach()) / steps
@@ -328,6 +347,7 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
         if epoch - best_epoch >= cfg.patience:
             break
     model.load_state_dict(best_state)
+    model.fold_shared_block()
     model.eval()
     metrics = {"best_epoch": best_epoch, "epochs_run": len(history),
                "train": evaluate_split(model, Ttr, cfg.edge_weight),
