@@ -31,7 +31,8 @@ demo: $(STAMP)
 # The shipped fields (contact_deform/models/<scene>_<collider>.pt), from scratch: FEM samples
 # into data/full/ (resumable), then training. About 3 h on one core (measured, shared machine). Each .pt has its
 # commands beside it (.cmd.txt). GEN_<name> are the generator flags each model was made with.
-GEN_jelly_sphere := --scene jelly --collider sphere --configurations 5 --locations 24 --rotations 2 --depths 3
+TRAIN_jelly_sphere := --shared-handles --val-by location
+GEN_jelly_sphere := --scene jelly --collider sphere --configurations 5 --locations 48 --rotations 2 --depths 3 --jobs 2
 GEN_jelly_star := --scene jelly --collider star --configurations 5 --locations 16 --rotations 2 --depths 3
 # duck + sphere: 40 contact locations (a location whose handles saw no training contact is
 # what the held-out samples test), the shared first-layer block, validation by location
