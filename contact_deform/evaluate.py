@@ -401,8 +401,7 @@ def evaluate(inp: Inputs, out: str | Path, es: EvalSettings, log=print) -> dict:
         raise DataError(f"{inp.heldout_dir}: no converged held-out samples to evaluate on")
     fns, sources, trained, fcfg = _methods(inp, es, log)
     methods = {}
-    for name in ("contact_centric", "object_space", "dense", "subspace_only",
-                 "sdf_projection"):  # one thread,
+    for name in METHODS[:-1]:  # all but full_fem (scored from its records below); one thread,
         methods[name] = {**score(fns[name], inp.heldout, scene, col), "source": sources[name]}
         log(f"evaluate: {name}: {methods[name]['relative_error_mean']:.3f} mean relative "
             f"error, {methods[name]['ms_per_eval']:.2f} ms")  # side by side, same samples

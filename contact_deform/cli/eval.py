@@ -118,14 +118,15 @@ def build_inputs(a, es, log=print):
             hp = {**hp, "configurations": [q for c, q in enumerate(hp["configurations"])
                                            if c not in seen]}
         gaps = heldout_gaps(scene, tp, hp) if hp["configurations"] else None
+    recipe = model_recipe(meta)  # what the fields trained for the report copy
     info = {"heldout_gaps": gaps, "train_data_info": info,
             "heldout_excluded_training_configurations": seen,
             "heldout_excluded_samples": n_conv - len(heldout),
             "heldout_not_converged": len(held) - n_conv,
             "heldout_failed_recorded": len(held.failed()),
-            "trained_here_recipe": model_recipe(meta)}
+            "trained_here_recipe": recipe}
     return Inputs(scene, collider, model, train, Path(data), heldout, held_dir,
-                  {"dense": a.dense, "object_space": a.object_space}, info, model_recipe(meta))
+                  {"dense": a.dense, "object_space": a.object_space}, info, recipe)
 
 
 def main(argv=None) -> int:

@@ -25,7 +25,7 @@ from ..field.baselines import ObjectSpaceConfig, train_object_space
 from ..field.checkpoint import save_checkpoint
 from ..field.data import SampleSet
 from ..field.model import FieldConfig
-from ..field.train import TrainConfig, train_field
+from ..field.train import VAL_BY, TrainConfig, train_field
 
 METHODS = ("contact_centric", "dense", "object_space")
 
@@ -47,7 +47,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--shared-handles", action="store_true",
                    help="train the first layer's handle blocks as one shared block plus small "
                         "per-handle ones (TrainConfig.shared_handles; saved as the plain field)")
-    p.add_argument("--val-by", choices=("auto", "configuration", "location"),
+    p.add_argument("--val-by", choices=VAL_BY,
                    help="validation groups (default: config, auto)")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)

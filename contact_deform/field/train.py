@@ -22,6 +22,9 @@ from .features import Normalisation, frame_rotation, relative_frames
 from .model import ContactField, FieldConfig
 
 
+VAL_BY = ("auto", "configuration", "location")  # TrainConfig.val_by
+
+
 @dataclass
 class TrainConfig:
     epochs: int = 200
@@ -118,6 +121,8 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
     """Targets and inputs for every sample; far-from-contact points subsampled (kept in part
     so the field learns zero there). frame: features.field_frame of the collider ("translation":
     the stored collider-frame targets are turned back to world axes, R = I)."""
+    if cfg.val_by not in VAL_BY:  # before any work
+        raise DataError(f"TrainConfig.val_by must be one of {VAL_BY}, found {cfg.val_by!r}")
     rng = np.random.default_rng(cfg.seed)
     edges = surface_edges(mesh.faces)
     n = mesh.n_nodes
@@ -158,9 +163,6 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
         return Points(*(np.concatenate([p[i] for p in parts]) for i in range(4)))
 
     cfgs, locs = np.array(cfgs), np.array(locs)
-    if cfg.val_by not in ("auto", "configuration", "location"):
-        raise DataError(f"TrainConfig.val_by must be auto | configuration | location, "
-                        f"found {cfg.val_by!r}")
     groups = locs if cfg.val_by == "location" or (
         cfg.val_by == "auto" and len(np.unique(cfgs)) < 2) else cfgs
     W = subspace.weights.toarray()
