@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import kernels
 from .geometry import Pose
 
 # the collider each scene's step figures use (the first of the driver's scripts)
@@ -54,6 +55,7 @@ class BenchOptions:
     node: bool = True
     node_duration: float = 10.0  # seconds of input per rate
     ros: bool = True  # publish with rclpy (False: build only)
+    compare_kernels: bool = True  # the step window again with the compiled kernels off
 
     @classmethod
     def quick(cls, **kw) -> "BenchOptions":
@@ -330,6 +332,18 @@ def bench_scene(name: str, opt: BenchOptions, model_dir: Path, pubs) -> dict:
         "field_timing": "TimedField wrapper around the runtime's prepare + evaluate, inside step()",
     }
     out["no_contact_ratio"] = out["no_contact_step_ms_median"] / out["step_ms_median"]
+    # the same window again on the numpy path (contact_deform.kernels off), side by side
+    out["kernels"] = kernels.enabled()
+    if out["kernels"] and opt.compare_kernels:
+        sim.reset()
+        with kernels.using(False):
+            st0 = run_steps(sim, name, col, times, fields[col], warm)
+        w0 = st0["wall"][st0["contact"]] if st0["contact"].any() else st0["wall"]
+        out["step_ms_median_numpy"] = _ms(w0)["median"]
+        out["step_ms_p99_numpy"] = _ms(w0)["p99"]
+        out["kernels_speedup"] = out["step_ms_median_numpy"] / out["step_ms_median"]
+        d = st0["last"].vertices - st["last"].vertices if st0["last"] is not None else 0.0
+        out["kernels_max_vertex_difference_m"] = float(np.abs(d).max())
     mid = float(times[warm + len(times[warm:]) // 2])
     if opt.fem:
         from .ros.driver import collider_pose
@@ -471,6 +485,7 @@ def run(opt: BenchOptions, out_dir: Path, log=print) -> dict:
            "environment": {"torch_threads": torch.get_num_threads(),
                            "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS"),
                            "loadavg": list(os.getloadavg()), "cpus": os.cpu_count(),
+                           "kernels": kernels.enabled(), "kernels_error": kernels.error(),
                            "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
            "scenes": {}}
     pubs = None

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
+from . import kernels
 from .errors import ConfigError
 from .geometry import Pose
 
@@ -31,6 +32,16 @@ def _points(p: np.ndarray) -> np.ndarray:
     if p.ndim != 2 or p.shape[1] != 3:
         raise ValueError(f"expected collider-frame points of shape (k, 3), got {p.shape}")
     return p
+
+
+def _kernel_sdf(fn, pose: Pose, x: np.ndarray, *shape):
+    """phi, grad (world) from a compiled per-point SDF kernel (``kernels``)."""
+    x = kernels.f64(x)
+    if x.ndim != 2 or x.shape[1] != 3:
+        raise ValueError(f"expected world points of shape (k, 3), got {x.shape}")
+    phi, g = np.empty(len(x)), np.empty((len(x), 3))
+    fn(x, kernels.f64(pose.R), kernels.f64(pose.t), *shape, phi, g)
+    return phi, g
 
 
 def _unit(d: np.ndarray) -> np.ndarray:
@@ -88,6 +99,12 @@ class Sphere(Collider):
         g = p / np.maximum(d, _EPS)[:, None]
         g[d < _EPS] = (0.0, 0.0, 1.0)
         return d - self.r, g
+
+    def sdf_world(self, pose, x):
+        k = kernels.get()
+        if k is None:
+            return super().sdf_world(pose, x)
+        return _kernel_sdf(k.sdf_sphere, pose, x, float(self.r))
 
     def to_trimesh(self):
         return trimesh.creation.icosphere(subdivisions=3, radius=self.r)
@@ -155,6 +172,12 @@ class Box(Collider):
             grad[ii] = gi
         return phi, grad
 
+    def sdf_world(self, pose, x):
+        k = kernels.get()
+        if k is None:
+            return super().sdf_world(pose, x)
+        return _kernel_sdf(k.sdf_box, pose, x, self.half_extents)
+
     def to_trimesh(self):
         return trimesh.creation.box(extents=2 * self.half_extents)
 
@@ -189,6 +212,12 @@ class Capsule(Collider):
         g = v / np.maximum(d, _EPS)[:, None]
         g[d < _EPS] = (1.0, 0.0, 0.0)
         return d - self.r, g
+
+    def sdf_world(self, pose, x):
+        k = kernels.get()
+        if k is None:
+            return super().sdf_world(pose, x)
+        return _kernel_sdf(k.sdf_capsule, pose, x, float(self.r), float(self.half_length))
 
     def to_trimesh(self):
         return trimesh.creation.capsule(height=2 * self.half_length, radius=self.r, count=[24, 24])

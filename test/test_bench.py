@@ -32,6 +32,9 @@ def test_quick_run_writes_json_and_markdown(tmp_path):
         assert s["steps_timed"] == 3 and s["steps_in_contact"] >= 1
         assert s["points_evaluated"] <= s["surface_vertices"]
         assert isinstance(s["fem_converged"], bool) and s["fem_iterations"] >= 1
+        if s["kernels"]:  # the same window on the numpy path, side by side
+            assert _finite_positive(s["step_ms_median_numpy"]) and s["kernels_speedup"] > 0
+            assert s["kernels_max_vertex_difference_m"] < 1e-4
     # the scaling rows: one collider, three distinct render resolutions, growing vertex counts
     rows = res["scaling"]["rows"]
     assert len(rows) == 3
@@ -43,6 +46,7 @@ def test_quick_run_writes_json_and_markdown(tmp_path):
         assert k in res["node"] and res["node"][k] is None
     md = (out / "bench.md").read_text()
     assert "| hand | small |" in md and "## Targets" in md
+    assert ("## Compiled kernels against the numpy path" in md) == res["environment"]["kernels"]
     assert {t["met"] for t in res["targets"] if "node" in t["target"]} == {None}
 
 

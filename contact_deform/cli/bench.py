@@ -52,6 +52,23 @@ def to_markdown(res: dict) -> str:
           "the field runtime's prepare + evaluate inside those steps (a timing wrapper). FEM = "
           "fem.solver.solve_full of the deepest pose of the window, from the rest shape. Mesh "
           "output = TriangleListMarker + PointCloudXYZ serialise + rclpy publish of both."]
+    kr = [(n, s) for n, s in res["scenes"].items() if s.get("step_ms_median_numpy") is not None]
+    if kr:
+        L += ["", "## Compiled kernels against the numpy path", "",
+              "The same step window run twice in this process: with the compiled kernels "
+              "(contact_deform.kernels, numba) and with them off (CONTACT_DEFORM_KERNELS=0). The second "
+              "run starts from Simulator.reset(), where the lagged elastic Hessian's refresh "
+              "schedule differs, hence the small vertex difference (stepped in lock-step, the "
+              "two paths agree to rounding: test/test_kernels.py).", "",
+              "| scene | kernels: step median / p99 [ms] | numpy: step median / p99 [ms] | "
+              "speed-up | largest vertex difference [m] |", "|---|---|---|---|---|"]
+        for n, s in kr:
+            L.append(f"| {n} | {_f(s['step_ms_median'])} / {_f(s['step_ms_p99'])} | "
+                     f"{_f(s['step_ms_median_numpy'])} / {_f(s['step_ms_p99_numpy'])} | "
+                     f"{_f(s['kernels_speedup'])} | {s['kernels_max_vertex_difference_m']:.1e} |")
+    elif not env.get("kernels", True):
+        L += ["", f"Compiled kernels off ({env.get('kernels_error') or 'switched off'}): the "
+              "numpy path throughout."]
     sc = res.get("scaling")
     if sc:
         L += ["", f"## Scaling (hand, {sc['collider']}; {sc['note']})", "",
@@ -105,6 +122,8 @@ def main(argv=None) -> int:
     p.add_argument("--node", action="store_true", help="run the node latency even with --quick")
     p.add_argument("--node-duration", type=float, default=None, help="seconds per input rate")
     p.add_argument("--no-ros", action="store_true", help="mesh output: build only, no publish")
+    p.add_argument("--no-kernel-compare", action="store_true",
+                   help="skip the second step window with the compiled kernels off")
     a = p.parse_args(argv)
     if a.steps is not None and a.steps < 1:
         p.error(f"--steps must be >= 1, got {a.steps}")
@@ -123,6 +142,7 @@ def main(argv=None) -> int:
     opt.scaling = opt.scaling and not a.no_scaling
     opt.node = (opt.node or a.node) and not a.no_node
     opt.ros = not a.no_ros
+    opt.compare_kernels = not a.no_kernel_compare
     try:
         res = run(opt, a.out)
     except ContactDeformError as exc:

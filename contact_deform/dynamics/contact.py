@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
+from .. import kernels
 from ..geometry import Pose
 from .basis import PointBasis  # noqa: F401 - re-exported (simulator, reduced)
 
@@ -152,8 +153,13 @@ def _embed_apply(Ei: np.ndarray, Ew: np.ndarray, Un: np.ndarray) -> np.ndarray:
     (scipy's kernel directly where available: the matrix constructor's checks cost more
     than the product at a few thousand rows)."""
     p, L = Ei.shape
-    ip = np.arange(0, p * L + 1, L, dtype=np.int64)
     Un = np.ascontiguousarray(Un, np.float64)
+    kn = kernels.get()
+    if kn is not None and Ei.dtype == np.int64:
+        out = np.empty((p, Un.shape[1]))
+        kn.embed(np.ascontiguousarray(Ei), kernels.f64(Ew), Un, out)
+        return out
+    ip = np.arange(0, p * L + 1, L, dtype=np.int64)
     if _csr_matvecs is not None and Ei.dtype == np.int64:
         out = np.zeros((p, Un.shape[1]))
         _csr_matvecs(p, Un.shape[0], Un.shape[1], ip, np.ascontiguousarray(Ei).ravel(),
@@ -411,18 +417,29 @@ class SurfaceContact:
             # clamp: |u| <= |du0| + |J0 - I|_F |xs - xs0|.
             p, L = self._loc.shape
             V = self.basis.vals  # (p, 3, L) on the padded dofs
-            if any(st.field is not None for st in stages):
+            with_fields = any(st.field is not None for st in stages)
+            if with_fields:
                 du0 = self.x0n - xs0[nr]
                 a = float(np.sqrt(np.einsum("ij,ij->i", du0, du0).max(initial=0.0)))
                 b = float(np.sqrt(((self.J0n - np.eye(3)) ** 2).sum(axis=(1, 2)).max(initial=0.0)))
-                V = np.matmul(self.J0n, V)
             else:  # subspace only: x = x_s
                 a, b = 0.0, 0.0
             # scattered into (p, 3, |U| + 1): the last column takes the padding (zeros)
             w = len(U) + 1
-            flat = (np.arange(0, 3 * p * w, w).reshape(p, 3, 1) + self._loc[:, None, :]).ravel()
-            Ad = np.zeros((p, 3, w))
-            Ad.ravel()[flat] = V.ravel()
+            kn = kernels.get()
+            if kn is not None:
+                Ad = np.empty((p, 3, w))
+                loc, V = kernels.i64(self._loc), kernels.f64(V)
+                if with_fields:
+                    kn.dense_map(kernels.f64(self.J0n), V, loc, Ad)
+                else:
+                    kn.dense_map_identity(V, loc, Ad)
+            else:
+                if with_fields:
+                    V = np.matmul(self.J0n, V)
+                flat = (np.arange(0, 3 * p * w, w).reshape(p, 3, 1) + self._loc[:, None, :]).ravel()
+                Ad = np.zeros((p, 3, w))
+                Ad.ravel()[flat] = V.ravel()
             self._fast = [Ad, a, b, col_max]
         self.x_near = None  # (|near|, 3) the near rows' x at the last ``final`` / ``output``
         self.umax = 0.0
@@ -553,6 +570,10 @@ class SurfaceContact:
         if not len(self.active):
             return 0.0
         Ei, Ew = self.embed_all
+        kn = kernels.get()
+        if kn is not None and Ei.dtype == np.int64:
+            return float(kn.max_embed_distance(Ei, kernels.f64(Ew), kernels.i64(self.active),
+                                               kernels.f64(nodes), kernels.f64(self.xs0)))
         d = _embed_apply(Ei[self.active], Ew[self.active], nodes) - self.xs0
         return float(np.sqrt(np.einsum("ij,ij->i", d, d).max()))
 
@@ -579,9 +600,13 @@ class SurfaceContact:
         Needs ``embed_all``; sets umax (the largest |u| over every render point)."""
         Ei, Ew = self.embed_all
         Un = self._node_u()
+        kn = kernels.get() if Un is not None and Ei.dtype == np.int64 else None
+        fused = self._embed_output(kn, Ei, Ew, nodes, Un) if kn is not None else None
         if Un is None:
             x = _embed_apply(Ei, Ew, nodes)
             un2 = None
+        elif fused is not None:
+            x, un2 = fused
         else:
             out = _embed_apply(Ei, Ew, np.hstack([nodes, Un]))  # (k, 6): x_s | u(xs0)
             du = out[:, 3:]
@@ -602,6 +627,13 @@ class SurfaceContact:
         self.umax = float(np.sqrt(un2.max(initial=0.0))) if un2 is not None else 0.0
         self.x_near = x[rows]
         return x
+
+    def _embed_output(self, kn, Ei, Ew, nodes, Un):
+        """``output``'s embedding product by the compiled kernel: (x (k, 3), |u|^2 (k,)), or
+        None where a row exceeds the clamp (overlapping fields: the numpy path clamps)."""
+        x, un2 = np.empty((len(Ei), 3)), np.empty(len(Ei))
+        top = kn.embed_output(Ei, kernels.f64(Ew), kernels.f64(nodes), kernels.f64(Un), x, un2)
+        return None if top > self.limit * self.limit else (x, un2)
 
     # ---- energy ----------------------------------------------------------------------
     def energy(self, q: np.ndarray, grad: bool = False, compact: bool = False):
@@ -714,9 +746,23 @@ class SurfaceContact:
         else:
             rows = np.concatenate(hit_rows)
             nn, kk, gx = np.concatenate(hit_n), np.concatenate(hit_k), np.concatenate(hit_g)
+        kn = kernels.get()
+        g = np.zeros(d)
+        if kn is not None:  # the same sums, row by row on A (no gathered copy)
+            rows = kernels.i64(rows)
+            gw = np.empty(w)
+            kn.rows_gradient(A, rows, kernels.f64(gx), gw)
+            g[U] = gw[:-1]
+            if self.hessian_rows and len(rows) > self.hessian_rows:
+                sel = np.linspace(0, len(rows) - 1, self.hessian_rows).astype(np.int64)
+                kk = kk[sel] * (kk.sum() / kk[sel].sum())
+                nn, rows = nn[sel], rows[sel]
+            m = nn * np.sqrt(kk)[:, None]
+            G = np.empty((len(rows), w - 1))
+            kn.rows_project(A, rows, kernels.f64(m), G)
+            return E, g, (U, G.T @ G)
         # g = sum over the hit rows of A_i^T g_x,i
         Ar = A[rows]  # (p, 3, |U| + 1), gathered once
-        g = np.zeros(d)
         g[U] = (gx.ravel() @ Ar.reshape(-1, w))[:-1]
         if self.hessian_rows and len(rows) > self.hessian_rows:
             # an inexact Newton matrix: evenly strided rows, rescaled (the gradient stays exact)

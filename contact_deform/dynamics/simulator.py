@@ -27,9 +27,10 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import scipy.linalg
 import scipy.sparse as sp
+from scipy.linalg import lapack
 
+from .. import kernels
 from ..errors import ConfigError
 from ..geometry import Pose
 from .contact import (ColliderStage, ContactInfo, PointBasis, RadialField, SurfaceContact,
@@ -60,6 +61,27 @@ def _padded_rows(A: sp.csr_matrix) -> tuple[np.ndarray, np.ndarray]:
 
 # node weights as dense rows up to this many handles (Simulator._node_weights)
 DENSE_WEIGHT_HANDLES = 64
+
+
+def _chol(A: np.ndarray) -> np.ndarray:
+    """The upper Cholesky factor of A (LAPACK potrf, as scipy.linalg.cho_factor without its
+    checks: the Newton step calls it a few times per substep)."""
+    if A.shape[0] == 0:
+        return np.zeros((0, 0))
+    c, info = lapack.dpotrf(A, lower=False, clean=False)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"Cholesky factorisation failed (potrf info {info})")
+    return c
+
+
+def _chol_solve(c: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Solve A x = b from ``_chol``'s factor (potrs, as scipy.linalg.cho_solve)."""
+    if c.shape[0] == 0:
+        return np.zeros(b.shape)
+    x, info = lapack.dpotrs(c, b, lower=False)
+    if info != 0:
+        raise ValueError(f"Cholesky solve failed (potrs info {info})")
+    return x
 
 
 class Simulator:
@@ -151,6 +173,9 @@ class Simulator:
         self._free_pos = np.cumsum(self.free) - 1  # (d,) position of a free dof among them
         self.last_failure = ""  # why the last rejected attempt was rejected (diagnostics)
         self._n_substeps = 0
+        # the step's compiled kernels (contact_deform.kernels), compiled or loaded now rather
+        # than at the first contact (a stall of seconds there on a fresh install)
+        kernels.warm()
         self.reset()
 
     def _add_springs(self, freq: float, mask: np.ndarray) -> None:
@@ -465,12 +490,17 @@ class Simulator:
             if gap @ gap > bound * bound:  # the bounding sphere cannot reach the object's box
                 continue
             col = self.scene.colliders[name]
-            if v2 is None:
-                v2 = np.einsum("ij,ij->i", self.vertices, self.vertices)
-            # (k,) squared distance of last frame's output from the collider centre, as
-            # |x|^2 - 2 x.t + |t|^2 (one GEMV; its rounding, ~1e-16 |x|^2, is far below the
-            # margins it is compared with)
-            r2 = v2 - 2.0 * (self.vertices @ pose.t) + float(pose.t @ pose.t)
+            # (k,) squared distance of last frame's output from the collider centre
+            kn = kernels.get()
+            if kn is not None:
+                r2 = np.empty(len(self.vertices))
+                kn.sq_dist(kernels.f64(self.vertices), kernels.f64(pose.t), r2)
+            else:
+                if v2 is None:
+                    v2 = np.einsum("ij,ij->i", self.vertices, self.vertices)
+                # as |x|^2 - 2 x.t + |t|^2 (one GEMV; its rounding, ~1e-16 |x|^2, is far
+                # below the margins it is compared with)
+                r2 = v2 - 2.0 * (self.vertices @ pose.t) + float(pose.t @ pose.t)
             gain = 1.0
             if fld is not None and fade > 0:
                 # the fade-in: the clearance c between the collider and the subspace surface
@@ -780,12 +810,11 @@ class Simulator:
                 sc = self._schur = (A, key, self._schur_factor(A, U))
             cA, cV, X, S, V = sc[2]
             if len(U) == 0:
-                return -scipy.linalg.cho_solve(cA, gf, check_finite=False)
+                return -_chol_solve(cA, gf)
             gU, gV = gf[U], gf[V]
-            yV = scipy.linalg.cho_solve(cV, gV, check_finite=False) if len(V) else gV
-            cS = scipy.linalg.cho_factor(S + HU, check_finite=False)
-            xU = scipy.linalg.cho_solve(cS, gU - X.T @ gV if len(V) else gU,
-                                        check_finite=False)
+            yV = _chol_solve(cV, gV) if len(V) else gV
+            cS = _chol(S + HU)
+            xU = _chol_solve(cS, gU - X.T @ gV if len(V) else gU)
             dx = np.empty_like(gf)
             dx[U] = xU
             if len(V):
@@ -805,15 +834,15 @@ class Simulator:
         on the free dofs f for the contact dofs U (positions among the free dofs)."""
         Af = A if self._all_free else A[np.ix_(self.free, self.free)]
         if len(U) == 0:
-            return scipy.linalg.cho_factor(Af, check_finite=False), None, None, None, None
+            return _chol(Af), None, None, None, None
         mask = np.ones(len(Af), bool)
         mask[U] = False
         V = np.flatnonzero(mask)
         if len(V) == 0:
             return None, None, None, Af[np.ix_(U, U)], V
-        cV = scipy.linalg.cho_factor(Af[np.ix_(V, V)], check_finite=False)
+        cV = _chol(Af[np.ix_(V, V)])
         AVU = Af[np.ix_(V, U)]
-        X = scipy.linalg.cho_solve(cV, AVU, check_finite=False)
+        X = _chol_solve(cV, AVU)
         return None, cV, X, Af[np.ix_(U, U)] - AVU.T @ X, V
 
     # ---- diagnostics ----------------------------------------------------------------------

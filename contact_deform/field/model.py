@@ -226,6 +226,7 @@ class FieldRuntime:
         self._Wo = (g["out.weight"].T * nrm.r_std).astype(dtype)  # (w_last, 3)
         self._bo = (g["out.bias"] * nrm.r_std).astype(dtype)
         self._P = None
+        self._stack = None  # (P, [Wz; P; b1]) for the dense-weights GEMM (``_stacked``)
         self._cache = _Cache()
         self._layout = {}
         self.chunk = 2048  # points per block in the gradient pass
@@ -259,19 +260,30 @@ class FieldRuntime:
         if self._P is None:
             raise RuntimeError("FieldRuntime.evaluate before prepare()")
         z = np.asarray(z, self.dtype)
-        a = z @ self._Wz + self._b1
         if self.config.sparse and isinstance(W, tuple):  # padded rows (see padded_weights)
+            a = z @ self._Wz + self._b1
             _padded_matmul_add(W[0], W[1], self._Pz, a)  # sum_h w_h(X) A_h f_h
+        elif self.config.sparse and isinstance(W, np.ndarray) and W.dtype == self.dtype:
+            # dense weight rows: z Wz + W P + b1 as one GEMM, [z | W | 1] [Wz; P; b1] (a K = 3
+            # GEMM alone runs far below the machine's rate)
+            X = np.empty((len(z), 4 + W.shape[1]), self.dtype)
+            X[:, :3] = z
+            X[:, 3:-1] = W
+            X[:, -1] = 1.0
+            a = X @ self._stacked()
         elif self.config.sparse:
+            a = z @ self._Wz + self._b1
             if W.dtype != self.dtype:  # pass W in the runtime's dtype to skip this cast
                 W = W.astype(self.dtype)
             a += W @ self._P  # sum_h w_h(X) A_h f_h: nnz(w(X)) x width per point
         else:
-            a += self._P
+            a = z @ self._Wz + self._b1 + self._P
         h = np.tanh(a, out=a)
         hs = [h]
         for Wl, bl in self._hidden:
-            h = np.tanh(h @ Wl + bl)
+            h = h @ Wl
+            h += bl
+            np.tanh(h, out=h)
             hs.append(h)
         r = h @ self._Wo + self._bo
         self._cache = _Cache(W, hs)
@@ -284,6 +296,13 @@ class FieldRuntime:
             sl = slice(i0, min(i0 + self.chunk, k))
             drdz[sl] = self._drdz(self._back_to_first(sl))
         return r, drdz
+
+    def _stacked(self) -> np.ndarray:
+        """(3 + H + 1, w0) [Wz; P; b1] for this frame's P (built once per ``prepare``)."""
+        st = self._stack
+        if st is None or st[0] is not self._P:
+            st = self._stack = (self._P, np.vstack([self._Wz, self._P, self._b1[None]]))
+        return st[1]
 
     def drdz_at(self, rows: np.ndarray) -> np.ndarray:
         """(len(rows), 3, 3) dr/dz at positions ``rows`` of the last ``evaluate``'s points,

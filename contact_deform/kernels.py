@@ -1,0 +1,97 @@
+"""Compiled kernels of the real-time step (issue 6), with the numpy code as the reference.
+
+The step is many small array passes over 10^2 to 10^4 rows; each kernel here does one of
+them in one loop (``_kernels_nb``, numba). ``get()`` returns the compiled module, or None
+where numba is missing or the kernels are switched off -- every caller then runs its numpy
+code, which computes the same values (the tests compare the two).
+
+Switch: the environment variable ``CONTACT_DEFORM_KERNELS=0`` (off for the process), or
+``use(False)`` / ``use(True)`` at run time (the benchmark's side-by-side comparison).
+"""
+from __future__ import annotations
+
+import os
+from contextlib import contextmanager
+
+import numpy as np
+
+_state = {"on": os.environ.get("CONTACT_DEFORM_KERNELS", "1").strip() not in ("0", "false", "off"),
+          "mod": None, "error": None}
+
+
+def get():
+    """The compiled kernels module, or None (off, or numba unavailable: ``error()`` says)."""
+    if not _state["on"]:
+        return None
+    mod = _state["mod"]
+    if mod is None:
+        try:
+            from . import _kernels_nb as mod
+        except ImportError as exc:  # no numba (or a broken one): the numpy path
+            _state["error"] = f"{type(exc).__name__}: {exc}"
+            mod = False
+        _state["mod"] = mod
+    return mod or None
+
+
+def enabled() -> bool:
+    return get() is not None
+
+
+def error() -> str | None:
+    """Why the kernels are unavailable (None: they are, or were not asked for yet)."""
+    return _state["error"]
+
+
+def use(on: bool) -> bool:
+    """Switch the kernels on or off for this process; returns the previous setting."""
+    prev = _state["on"]
+    _state["on"] = bool(on)
+    return prev
+
+
+@contextmanager
+def using(on: bool):
+    """``with kernels.using(False): ...`` runs the block on the numpy path."""
+    prev = use(on)
+    try:
+        yield
+    finally:
+        use(prev)
+
+
+def warm() -> bool:
+    """Compile (or load from numba's cache) every kernel now, on tiny inputs of the types the
+    step passes, so that no step pays for it (a first compile takes seconds; the cache then
+    makes it ~0.1 s). Returns whether the kernels are on. The Simulator calls it."""
+    k = get()
+    if k is None:
+        return False
+    if _state.get("warm"):
+        return True
+    x, R, t = np.zeros((2, 3)), np.eye(3), np.zeros(3)
+    phi, g = np.empty(2), np.empty((2, 3))
+    k.sdf_sphere(x, R, t, 0.1, phi, g)
+    k.sdf_box(x, R, t, np.full(3, 0.1), phi, g)
+    k.sdf_capsule(x, R, t, 0.1, 0.1, phi, g)
+    Ei, Ew, rows = np.zeros((2, 2), np.int64), np.zeros((2, 2)), np.arange(2, dtype=np.int64)
+    k.embed(Ei, Ew, x, np.empty((2, 3)))
+    k.max_embed_distance(Ei, Ew, rows, x, x)
+    k.embed_output(Ei, Ew, x, x, np.empty((2, 3)), np.empty(2))
+    A, vals = np.zeros((2, 3, 3)), np.zeros((2, 3, 2))
+    k.dense_map(np.zeros((2, 3, 3)), vals, Ei, A)
+    k.dense_map_identity(vals, Ei, A)
+    k.rows_gradient(A, rows, x, np.empty(3))
+    k.rows_project(A, rows, x, np.empty((2, 2)))
+    k.sq_dist(x, t, phi)
+    _state["warm"] = True
+    return True
+
+
+def f64(a: np.ndarray) -> np.ndarray:
+    """a as a C-contiguous float64 array (no copy when it is one)."""
+    return np.ascontiguousarray(a, np.float64)
+
+
+def i64(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, np.int64)

@@ -1,0 +1,157 @@
+"""The step's compiled kernels (contact_deform.kernels, issue 6) against the numpy code they
+replace: each kernel on random inputs, and whole simulations with the kernels on and off."""
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from contact_deform import kernels
+from contact_deform.colliders import Box, Capsule, Sphere
+from contact_deform.geometry import Pose, axis_angle_to_matrix
+
+kn = kernels.get()
+needs_kernels = pytest.mark.skipif(kn is None, reason=f"kernels unavailable: {kernels.error()}")
+
+
+def _pose(seed):
+    rng = np.random.default_rng(seed)
+    return Pose(axis_angle_to_matrix(rng.normal(size=3)), rng.normal(scale=0.01, size=3))
+
+
+def test_switch_and_warm():
+    with kernels.using(False):
+        assert kernels.get() is None and not kernels.enabled() and kernels.warm() is False
+    assert kernels.enabled() == (kn is not None)
+    if kn is not None:
+        assert kernels.warm() is True
+    prev = kernels.use(False)
+    assert kernels.get() is None
+    kernels.use(prev)
+    assert kernels.enabled() == (kn is not None)
+
+
+@needs_kernels
+@pytest.mark.parametrize("col", [Sphere(0.02), Box(np.array([0.02, 0.01, 0.015])),
+                                 Capsule(0.008, 0.02)], ids=["sphere", "box", "capsule"])
+def test_sdf_kernels_match_the_numpy_sdf(col):
+    """phi and the world gradient, inside and out, at the centre and on the axes (the
+    degenerate gradients; no exact ties between a box's faces, where either face is right),
+    for a rotated pose and a non-contiguous input."""
+    P = _pose(1)
+    rng = np.random.default_rng(2)
+    loc = np.vstack([rng.normal(scale=0.02, size=(3000, 3)), np.zeros((1, 3)),
+                     np.eye(3) * 0.004, -np.eye(3) * 0.03, [[0.0, 0.0, 0.01]]])
+    x = P.apply(loc)
+    xs = np.asfortranarray(x)  # a layout the kernel's wrapper must accept
+    phi, g = col.sdf_world(P, xs)
+    with kernels.using(False):
+        phi0, g0 = col.sdf_world(P, x)
+    assert (phi0 < 0).sum() > 100 and (phi0 > 0).sum() > 100
+    np.testing.assert_allclose(phi, phi0, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(g, g0, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(np.linalg.norm(g, axis=1), 1.0, atol=1e-12)
+    with pytest.raises(ValueError, match=r"\(k, 3\)"):
+        col.sdf_world(P, np.zeros((4, 2)))
+
+
+@needs_kernels
+def test_embedding_kernels_match_the_sparse_product():
+    rng = np.random.default_rng(3)
+    n, k, L = 50, 200, 4
+    Ei = rng.integers(0, n + 1, size=(k, L)).astype(np.int64)  # n: the padding row
+    Ew = rng.random((k, L))
+    U = np.vstack([rng.normal(size=(n, 6)), np.zeros((1, 6))])
+    E = sp.csr_matrix((Ew.ravel(), Ei.ravel(), np.arange(0, k * L + 1, L)), shape=(k, n + 1))
+    ref = E @ U
+    out = np.empty((k, 6))
+    kn.embed(Ei, Ew, U, out)
+    np.testing.assert_allclose(out, ref, rtol=1e-14, atol=1e-14)
+    from contact_deform.dynamics.contact import _embed_apply
+    np.testing.assert_allclose(_embed_apply(Ei, Ew, U), ref, rtol=1e-14, atol=1e-14)
+    # the output product: x = E nodes + E u, |E u|^2 and its largest value
+    x, un2 = np.empty((k, 3)), np.empty(k)
+    top = kn.embed_output(Ei, Ew, np.ascontiguousarray(U[:, :3]), np.ascontiguousarray(U[:, 3:]),
+                          x, un2)
+    np.testing.assert_allclose(x, ref[:, :3] + ref[:, 3:], rtol=1e-13, atol=1e-14)
+    np.testing.assert_allclose(un2, (ref[:, 3:] ** 2).sum(1), rtol=1e-13)
+    assert top == pytest.approx(un2.max(), rel=1e-15)
+    # the candidates' largest motion from a reference
+    rows = np.sort(rng.choice(k, 40, replace=False)).astype(np.int64)
+    ref_x = rng.normal(size=(40, 3))
+    d = np.linalg.norm(ref[rows, :3] - ref_x, axis=1).max()
+    assert kn.max_embed_distance(Ei, Ew, rows, np.ascontiguousarray(U[:, :3]), ref_x) == \
+        pytest.approx(d, rel=1e-13)
+    v2 = np.empty(k)
+    kn.sq_dist(ref[:, :3].copy(), ref_x[0], v2)
+    np.testing.assert_allclose(v2, ((ref[:, :3] - ref_x[0]) ** 2).sum(1), rtol=1e-13)
+
+
+@needs_kernels
+def test_dense_map_and_row_products_match_numpy():
+    """The near rows' affine map A (p, 3, |U| + 1) and the energy's sums over hit rows."""
+    rng = np.random.default_rng(4)
+    p, L, w = 30, 5, 12
+    loc = np.stack([rng.choice(w - 1, L, replace=False) for _ in range(p)]).astype(np.int64)
+    loc[:, -1] = w - 1  # one padding entry per row (value 0)
+    vals = rng.normal(size=(p, 3, L))
+    vals[:, :, -1] = 0.0
+    J = rng.normal(size=(p, 3, 3))
+    ref = np.zeros((p, 3, w))
+    V = np.matmul(J, vals)
+    for i in range(p):
+        for l in range(L):
+            ref[i, :, loc[i, l]] = V[i, :, l]
+    A = np.full((p, 3, w), np.nan)
+    kn.dense_map(J, vals, loc, A)
+    np.testing.assert_allclose(A, ref, rtol=1e-14, atol=1e-15)
+    kn.dense_map_identity(vals, loc, A)
+    ref_i = np.zeros((p, 3, w))
+    for i in range(p):
+        for l in range(L):
+            ref_i[i, :, loc[i, l]] = vals[i, :, l]
+    np.testing.assert_array_equal(A, ref_i)
+    rows = np.array([3, 7, 7, 20], np.int64)
+    gx, m = rng.normal(size=(4, 3)), rng.normal(size=(4, 3))
+    g = np.empty(w)
+    kn.rows_gradient(ref, rows, gx, g)
+    np.testing.assert_allclose(g, gx.ravel() @ ref[rows].reshape(-1, w), rtol=1e-13, atol=1e-14)
+    G = np.empty((4, w - 1))
+    kn.rows_project(ref, rows, m, G)
+    np.testing.assert_allclose(G, np.matmul(m[:, None, :], ref[rows])[:, 0, :-1], rtol=1e-13,
+                               atol=1e-14)
+
+
+@needs_kernels
+@pytest.mark.parametrize("scene_name,colliders", [("hand", ("cube", "sphere")),
+                                                  ("duck", ("sphere",))])
+def test_simulation_is_the_same_with_and_without_kernels(tmp_path, scene_name, colliders):
+    """Two simulators of one scene (fields on the tet nodes, the default path), stepped in
+    lock-step along the driver's scripts with the kernels on and off: the same contacts and
+    the same surface to rounding."""
+    from contact_deform import bench
+    from contact_deform.dynamics.fields import load_fields
+    from contact_deform.dynamics.simulator import SimConfig, Simulator
+    from contact_deform.ros.driver import collider_pose
+    from contact_deform.scenes import build_scene
+
+    sc = build_scene(scene_name, "small")
+    paths = {c: bench.untrained_checkpoint(sc, c, tmp_path / f"{c}.pt", seed=i)
+             for i, c in enumerate(colliders)}
+    cfg = SimConfig.load(scene=scene_name).replace(cubature_elements=60)
+    sims = {on: Simulator(sc, load_fields(sc, paths), cfg) for on in (True, False)}
+    worst, touched = 0.0, 0
+    for i in range(90):
+        res = {}
+        for on, sim in sims.items():
+            with kernels.using(on):
+                for c in colliders:
+                    p, q = collider_pose(scene_name, c, 0.4 + 0.02 * i)
+                    sim.set_collider_pose(c, Pose.from_quat(p, q))
+                res[on] = sim.step()
+        a, b = res[True], res[False]
+        assert a.ok and b.ok
+        assert [ci.n_points for ci in a.contacts.values()] == \
+            [ci.n_points for ci in b.contacts.values()]
+        touched += any(ci.active for ci in a.contacts.values())
+        worst = max(worst, float(np.abs(a.vertices - b.vertices).max()))
+    assert touched >= 20
+    assert worst < 1e-9, worst
