@@ -120,35 +120,38 @@ def max_embed_distance(Ei, Ew, rows, U, ref):
 
 
 @_jit
-def dense_map(J, vals, loc, Ad):
-    """Ad (p, 3, w) (zeroed here) with Ad[i, :, loc[i, l]] = J_i vals[i, :, l]: the near rows'
-    affine map x = x0 + A (q - q0)_U (SurfaceContact); J (p, 3, 3)."""
-    p, _, L = vals.shape
+def dense_map(J, vals, rows, loc, Ad):
+    """Ad (p, 3, w) (zeroed here) with Ad[i, :, loc[i, l]] = J_i vals[rows[i], :, l]: the near
+    rows' affine map x = x0 + A (q - q0)_U (SurfaceContact); J (p, 3, 3), vals the full
+    padded basis (k, 3, L0), loc (p, L) with L <= L0 (the rows' entries past L are padding)."""
+    p, L = loc.shape
     w = Ad.shape[2]
     for i in range(p):
+        r = rows[i]
         for a in range(3):
             for c in range(w):
                 Ad[i, a, c] = 0.0
         for l in range(L):
             c = loc[i, l]
-            v0, v1, v2 = vals[i, 0, l], vals[i, 1, l], vals[i, 2, l]
+            v0, v1, v2 = vals[r, 0, l], vals[r, 1, l], vals[r, 2, l]
             for a in range(3):
                 Ad[i, a, c] = J[i, a, 0] * v0 + J[i, a, 1] * v1 + J[i, a, 2] * v2
 
 
 @_jit
-def dense_map_identity(vals, loc, Ad):
+def dense_map_identity(vals, rows, loc, Ad):
     """``dense_map`` with J = I (subspace only: x = x_s)."""
-    p, _, L = vals.shape
+    p, L = loc.shape
     w = Ad.shape[2]
     for i in range(p):
+        r = rows[i]
         for a in range(3):
             for c in range(w):
                 Ad[i, a, c] = 0.0
         for l in range(L):
             c = loc[i, l]
             for a in range(3):
-                Ad[i, a, c] = vals[i, a, l]
+                Ad[i, a, c] = vals[r, a, l]
 
 
 @_jit

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 from contextlib import contextmanager
+from functools import wraps
 
 import numpy as np
 
@@ -79,13 +80,26 @@ def warm() -> bool:
     k.max_embed_distance(Ei, Ew, rows, x, x)
     k.embed_output(Ei, Ew, x, x, np.empty((2, 3)), np.empty(2))
     A, vals = np.zeros((2, 3, 3)), np.zeros((2, 3, 2))
-    k.dense_map(np.zeros((2, 3, 3)), vals, Ei, A)
-    k.dense_map_identity(vals, Ei, A)
+    k.dense_map(np.zeros((2, 3, 3)), vals, rows, Ei, A)
+    k.dense_map_identity(vals, rows, Ei, A)
     k.rows_gradient(A, rows, x, np.empty(3))
     k.rows_project(A, rows, x, np.empty((2, 2)))
     k.sq_dist(x, t, phi)
     _state["warm"] = True
     return True
+
+
+def numpy_only(fn):
+    """Decorator: run ``fn`` with the kernels off. The offline FEM (the ground truth) keeps
+    the numpy SDFs, so generated data stay bit-identical to runs without the kernels: its
+    Newton stop is sensitive to the last bits of phi (measured: the benchmark's jelly + sphere
+    solve converges in 50 iterations on numpy and runs to its limit of 60 with the kernels'
+    rounding)."""
+    @wraps(fn)
+    def run(*a, **kw):
+        with using(False):
+            return fn(*a, **kw)
+    return run
 
 
 def f64(a: np.ndarray) -> np.ndarray:

@@ -100,10 +100,14 @@ def test_dense_map_and_row_products_match_numpy():
     for i in range(p):
         for l in range(L):
             ref[i, :, loc[i, l]] = V[i, :, l]
+    # the kernel reads the rows in place from a full basis (more rows, one more padding slot)
+    full = rng.normal(size=(3 * p, 3, L + 1))
+    rows_in = rng.permutation(3 * p)[:p].astype(np.int64)
+    full[rows_in, :, :L] = vals
     A = np.full((p, 3, w), np.nan)
-    kn.dense_map(J, vals, loc, A)
+    kn.dense_map(J, full, rows_in, loc, A)
     np.testing.assert_allclose(A, ref, rtol=1e-14, atol=1e-15)
-    kn.dense_map_identity(vals, loc, A)
+    kn.dense_map_identity(full, rows_in, loc, A)
     ref_i = np.zeros((p, 3, w))
     for i in range(p):
         for l in range(L):
@@ -155,3 +159,30 @@ def test_simulation_is_the_same_with_and_without_kernels(tmp_path, scene_name, c
         worst = max(worst, float(np.abs(a.vertices - b.vertices).max()))
     assert touched >= 20
     assert worst < 1e-9, worst
+
+
+def test_fem_ground_truth_runs_on_the_numpy_sdf():
+    """The offline FEM keeps the numpy SDF (kernels.numpy_only): inside a solve the kernels
+    are off, and a solve gives bit-identical results with the kernels on or off."""
+    from contact_deform.fem.material import Material
+    from contact_deform.fem.solver import SolverSettings, solve_full
+    from contact_deform.mesh import box_tet_mesh
+
+    seen = []
+
+    class Probe(Sphere):  # records whether the kernels were on when the solver asked
+        def sdf_world(self, pose, x):
+            seen.append(kernels.enabled())
+            return super().sdf_world(pose, x)
+
+    mesh = box_tet_mesh([0, 0, 0], [1.0, 1.0, 0.5], (4, 4, 3))
+    fixed = np.flatnonzero(mesh.nodes[:, 2] < 1e-9)
+    pose = Pose(np.eye(3), [0.5, 0.5, 0.5 + 0.3 - 0.05])
+    mat = Material(young=1e5, poisson=0.3, density=1000.0)
+    r1 = solve_full(mesh, mat, Probe(0.3), pose, fixed, SolverSettings(newton_rtol=1e-10))
+    with kernels.using(False):
+        r0 = solve_full(mesh, mat, Sphere(0.3), pose, fixed, SolverSettings(newton_rtol=1e-10))
+    assert seen and not any(seen)
+    assert r1.converged and r1.iterations == r0.iterations
+    np.testing.assert_array_equal(r1.x, r0.x)
+    assert kernels.enabled() == (kn is not None)  # switched back on after the solve

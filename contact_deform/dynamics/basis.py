@@ -40,11 +40,26 @@ class PointBasis:
         is at the end of each row), so fewer columns for every later product."""
         if not trim:
             return PointBasis(self.cols[idx], self.vals[idx], self.off[idx], self.n_dof)
+        L = self._width(idx)
+        return PointBasis(self.cols[idx, :L], self.vals[idx, :, :L], self.off[idx], self.n_dof)
+
+    def _width(self, idx: np.ndarray) -> int:
+        """The longest row of idx (``take``'s trim)."""
         counts = getattr(self, "_counts", None)
         if counts is None:
             counts = self._counts = (self.cols < self.n_dof).sum(axis=1)
-        L = max(int(counts[idx].max(initial=1)), 1)
-        return PointBasis(self.cols[idx, :L], self.vals[idx, :, :L], self.off[idx], self.n_dof)
+        return max(int(counts[idx].max(initial=1)), 1)
+
+    def cols_of(self, idx: np.ndarray, trim: bool = False) -> np.ndarray:
+        """``take(idx, trim).cols`` without gathering the values."""
+        return self.cols[idx, :self._width(idx)] if trim else self.cols[idx]
+
+    def vals_c(self) -> np.ndarray:
+        """vals as a C-contiguous float64 array (for the compiled kernels; cached)."""
+        v = getattr(self, "_vals_c", None)
+        if v is None or v[0] is not self.vals:
+            v = self._vals_c = (self.vals, np.ascontiguousarray(self.vals, np.float64))
+        return v[1]
 
     def apply(self, q: np.ndarray) -> np.ndarray:
         """(p, block) x = B q + o."""

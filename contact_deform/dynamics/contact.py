@@ -36,6 +36,7 @@ J0 -- and only the nodes the near rows use get dr/dz, from the first pass's acti
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 import scipy.sparse as sp
@@ -140,6 +141,19 @@ class RadialField:
             return r, None
         drdz = e[:, None, None] * (np.eye(3)[None] - 2.0 / self.sigma ** 2 * z[:, :, None] * z[:, None, :])
         return r, drdz
+
+
+@lru_cache(maxsize=4096)
+def _strided_cached(n: int, k: int) -> np.ndarray:
+    a = np.linspace(0, n - 1, k).astype(np.int64)
+    a.flags.writeable = False
+    return a
+
+
+def _strided(n: int, k: int) -> np.ndarray:
+    """(k,) evenly strided positions into n rows, np.linspace(0, n - 1, k) truncated (the
+    inexact Newton matrix's rows), cached: the same few counts recur every substep."""
+    return _strided_cached(int(n), int(k))
 
 
 def _rows(W, idx):
@@ -390,7 +404,9 @@ class SurfaceContact:
                     self.n_field_points = nf
         else:
             self.near = np.arange(len(active))
-        self.basis = point_basis.take(active[self.near], trim=True)  # energy / gradient rows
+        # the energy / gradient rows: their basis rows are gathered when first needed (the
+        # compiled path reads them in place)
+        self._point_basis, self._basis_rows, self._basis = point_basis, active[self.near], None
         self._fast = None
         self.q0 = None  # the state at xs0 (set by the caller: enables the composed map)
         pos = -np.ones(len(active), np.int64)
@@ -403,20 +419,22 @@ class SurfaceContact:
             self.cand_near.append(pn[ok])
             self.phi0_near.append(phis[i][ok] if linearised else np.full(int(ok.sum()), -np.inf))
         # the near rows' dofs: their union U and each entry's position in U (padding -> |U|)
-        d = self.basis.n_dof
+        d = point_basis.n_dof
+        kn = kernels.get()
+        cols = point_basis.cols_of(self._basis_rows, trim=True) if kn is not None else \
+            self.basis.cols
         used = np.zeros(d + 1, bool)
-        used[self.basis.cols.ravel()] = True
+        used[cols.ravel()] = True
         U = np.flatnonzero(used[:d])
         lookup = np.full(d + 1, len(U), np.int64)
         lookup[U] = np.arange(len(U))
-        self._U, self._loc = U, lookup[self.basis.cols]
+        self._U, self._loc = U, lookup[cols]
         if linearised:
             # x = x0 + J0 (x_s - xs0) on the near rows is affine in q: with x_s = B q + o,
             # x = x0 + A (q - q0)_U, A_i = J0_i B_i on the near rows' dofs U only (dense:
             # each energy call is then a few GEMVs). Valid while no |u| can exceed the
             # clamp: |u| <= |du0| + |J0 - I|_F |xs - xs0|.
             p, L = self._loc.shape
-            V = self.basis.vals  # (p, 3, L) on the padded dofs
             with_fields = any(st.field is not None for st in stages)
             if with_fields:
                 du0 = self.x0n - xs0[nr]
@@ -426,15 +444,16 @@ class SurfaceContact:
                 a, b = 0.0, 0.0
             # scattered into (p, 3, |U| + 1): the last column takes the padding (zeros)
             w = len(U) + 1
-            kn = kernels.get()
-            if kn is not None:
+            if kn is not None:  # from the full basis rows in place (no gathered copy)
                 Ad = np.empty((p, 3, w))
-                loc, V = kernels.i64(self._loc), kernels.f64(V)
+                rows, loc = kernels.i64(self._basis_rows), kernels.i64(self._loc)
+                Vf = point_basis.vals_c()
                 if with_fields:
-                    kn.dense_map(kernels.f64(self.J0n), V, loc, Ad)
+                    kn.dense_map(kernels.f64(self.J0n), Vf, rows, loc, Ad)
                 else:
-                    kn.dense_map_identity(V, loc, Ad)
+                    kn.dense_map_identity(Vf, rows, loc, Ad)
             else:
+                V = self.basis.vals  # (p, 3, L) on the padded dofs
                 if with_fields:
                     V = np.matmul(self.J0n, V)
                 flat = (np.arange(0, 3 * p * w, w).reshape(p, 3, 1) + self._loc[:, None, :]).ravel()
@@ -443,6 +462,13 @@ class SurfaceContact:
             self._fast = [Ad, a, b, col_max]
         self.x_near = None  # (|near|, 3) the near rows' x at the last ``final`` / ``output``
         self.umax = 0.0
+
+    @property
+    def basis(self) -> PointBasis:
+        """The near rows' PointBasis (padded to their longest row), gathered on first use."""
+        if self._basis is None:
+            self._basis = self._point_basis.take(self._basis_rows, trim=True)
+        return self._basis
 
     @property
     def x0(self) -> np.ndarray:
@@ -697,7 +723,7 @@ class SurfaceContact:
         rows, nn, kk = np.concatenate(hit_rows), np.concatenate(hit_n), np.concatenate(hit_k)
         if self.hessian_rows and len(rows) > self.hessian_rows:
             # an inexact Newton matrix: evenly strided rows, rescaled (the gradient stays exact)
-            sel = np.linspace(0, len(rows) - 1, self.hessian_rows).astype(np.int64)
+            sel = _strided(len(rows), self.hessian_rows)
             kk = kk[sel] * (kk.sum() / kk[sel].sum())
             rows, nn = rows[sel], nn[sel]
         # Gauss-Newton: each penetrating (point, collider) is rank one, k a (J^T n)(J^T n)^T
@@ -712,7 +738,7 @@ class SurfaceContact:
         A = self._fast[0]  # (p, 3, |U| + 1), the last column zero (padding)
         U = self._U
         w = len(U) + 1
-        d = self.basis.n_dof
+        d = self._point_basis.n_dof
         x_all = None
         E = 0.0
         hit_rows, hit_n, hit_k, hit_g = [], [], [], []
@@ -754,7 +780,7 @@ class SurfaceContact:
             kn.rows_gradient(A, rows, kernels.f64(gx), gw)
             g[U] = gw[:-1]
             if self.hessian_rows and len(rows) > self.hessian_rows:
-                sel = np.linspace(0, len(rows) - 1, self.hessian_rows).astype(np.int64)
+                sel = _strided(len(rows), self.hessian_rows)
                 kk = kk[sel] * (kk.sum() / kk[sel].sum())
                 nn, rows = nn[sel], rows[sel]
             m = nn * np.sqrt(kk)[:, None]
@@ -766,7 +792,7 @@ class SurfaceContact:
         g[U] = (gx.ravel() @ Ar.reshape(-1, w))[:-1]
         if self.hessian_rows and len(rows) > self.hessian_rows:
             # an inexact Newton matrix: evenly strided rows, rescaled (the gradient stays exact)
-            sel = np.linspace(0, len(rows) - 1, self.hessian_rows).astype(np.int64)
+            sel = _strided(len(rows), self.hessian_rows)
             kk = kk[sel] * (kk.sum() / kk[sel].sum())
             nn, Ar = nn[sel], Ar[sel]
         # Gauss-Newton rows sqrt(k a) n^T A_i, one GEMM on the near rows' dofs U only

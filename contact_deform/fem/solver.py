@@ -42,6 +42,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spl
 
+from .. import kernels
 from ..colliders import Collider
 from ..errors import SolverError
 from ..geometry import Pose
@@ -335,6 +336,7 @@ def _result(prob: ContactProblem, d, st, t0, factorizations, violation=0.0) -> F
                      contact_nodes=prob.contact_nodes[st["pen"] > 0])
 
 
+@kernels.numpy_only
 def load_path(collider: Collider, pose: Pose, x_surface: np.ndarray, steps: int) -> list[Pose]:
     """``steps`` poses ending at ``pose``: the collider retracted along the contact normal
     of the deepest penetrating point by its depth, then advanced in equal steps."""
@@ -354,6 +356,7 @@ def _as_path(collider, pose, x_surface, settings) -> list[Pose]:
     return list(pose)
 
 
+@kernels.numpy_only
 def solve_full(mesh: TetMesh, material: Material, collider: Collider, pose,
                fixed_nodes=None, settings: SolverSettings | None = None, x0=None,
                fixed_dofs=None, elastic: ElasticModel | None = None) -> FemResult:
@@ -431,6 +434,7 @@ class NullSpaceSolver:
                 break
         return p, 0
 
+    @kernels.numpy_only
     def solve(self, x_s: np.ndarray, collider: Collider, pose, d0=None) -> FemResult:
         """x_s: (n, 3) subspace positions (world); pose: a Pose or a load path of poses;
         d0: (n, 3) warm start (projected into the null space). Returns the last result."""
