@@ -10,77 +10,88 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from .kernels import BOX, CAPSULE, SPHERE  # noqa: F401 - shape codes (Collider.kernel_shape)
+
 _EPS = 1e-12
 _jit = nb.njit(cache=True, nogil=True, error_model="numpy")
 
 
 @_jit
-def _to_local(x, R, t, i):
-    """R^T (x_i - t) (Pose.apply_inverse) as three scalars."""
-    d0, d1, d2 = x[i, 0] - t[0], x[i, 1] - t[1], x[i, 2] - t[2]
+def _to_local(x0, x1, x2, R, t):
+    """R^T (x - t) (Pose.apply_inverse) as three scalars."""
+    d0, d1, d2 = x0 - t[0], x1 - t[1], x2 - t[2]
     return (d0 * R[0, 0] + d1 * R[1, 0] + d2 * R[2, 0],
             d0 * R[0, 1] + d1 * R[1, 1] + d2 * R[2, 1],
             d0 * R[0, 2] + d1 * R[1, 2] + d2 * R[2, 2])
 
 
 @_jit
-def _to_world(g, R, i, g0, g1, g2):
-    """g_i = R (g0, g1, g2) (a collider-frame gradient in world: g @ R^T)."""
-    for b in range(3):
-        g[i, b] = R[b, 0] * g0 + R[b, 1] * g1 + R[b, 2] * g2
-
-
-@_jit
-def sdf_sphere(x, R, t, r, phi, g):
-    """colliders.Sphere.sdf_world: phi (k,), g (k, 3) world, for world points x (k, 3)."""
-    for i in range(x.shape[0]):
-        p0, p1, p2 = _to_local(x, R, t, i)
+def _sdf_local(code, prm, p0, p1, p2):
+    """(phi, g0, g1, g2) of a collider-frame point: the numpy ``sdf`` of colliders.Sphere
+    (prm: r), Box (half extents; inside: the axis of the largest w, the first of equals) and
+    Capsule (r, half length; axis z), with the same degenerate-point gradients."""
+    if code == SPHERE:
         d = np.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
-        phi[i] = d - r
         if d < _EPS:
-            _to_world(g, R, i, 0.0, 0.0, 1.0)
-        else:
-            _to_world(g, R, i, p0 / d, p1 / d, p2 / d)
-
-
-@_jit
-def sdf_box(x, R, t, h, phi, g):
-    """colliders.Box.sdf_world (inside: the axis of the largest w, the first of equals)."""
-    for i in range(x.shape[0]):
-        p0, p1, p2 = _to_local(x, R, t, i)
-        s0 = 1.0 if p0 >= 0 else -1.0
-        s1 = 1.0 if p1 >= 0 else -1.0
-        s2 = 1.0 if p2 >= 0 else -1.0
-        w0, w1, w2 = abs(p0) - h[0], abs(p1) - h[1], abs(p2) - h[2]
-        q0, q1, q2 = max(w0, 0.0), max(w1, 0.0), max(w2, 0.0)
-        out = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
-        if out <= 0.0:
-            if w0 >= w1 and w0 >= w2:
-                phi[i] = w0
-                _to_world(g, R, i, s0, 0.0, 0.0)
-            elif w1 >= w2:
-                phi[i] = w1
-                _to_world(g, R, i, 0.0, s1, 0.0)
-            else:
-                phi[i] = w2
-                _to_world(g, R, i, 0.0, 0.0, s2)
-        else:
-            phi[i] = out
-            _to_world(g, R, i, s0 * q0 / out, s1 * q1 / out, s2 * q2 / out)
-
-
-@_jit
-def sdf_capsule(x, R, t, r, hl, phi, g):
-    """colliders.Capsule.sdf_world (axis z, half length hl)."""
-    for i in range(x.shape[0]):
-        p0, p1, p2 = _to_local(x, R, t, i)
+            return d - prm[0], 0.0, 0.0, 1.0
+        return d - prm[0], p0 / d, p1 / d, p2 / d
+    if code == CAPSULE:
+        hl = prm[1]
         v2 = p2 - min(max(p2, -hl), hl)
         d = np.sqrt(p0 * p0 + p1 * p1 + v2 * v2)
-        phi[i] = d - r
         if d < _EPS:
-            _to_world(g, R, i, 1.0, 0.0, 0.0)
-        else:
-            _to_world(g, R, i, p0 / d, p1 / d, v2 / d)
+            return d - prm[0], 1.0, 0.0, 0.0
+        return d - prm[0], p0 / d, p1 / d, v2 / d
+    s0 = 1.0 if p0 >= 0 else -1.0
+    s1 = 1.0 if p1 >= 0 else -1.0
+    s2 = 1.0 if p2 >= 0 else -1.0
+    w0, w1, w2 = abs(p0) - prm[0], abs(p1) - prm[1], abs(p2) - prm[2]
+    q0, q1, q2 = max(w0, 0.0), max(w1, 0.0), max(w2, 0.0)
+    out = np.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+    if out <= 0.0:
+        if w0 >= w1 and w0 >= w2:
+            return w0, s0, 0.0, 0.0
+        if w1 >= w2:
+            return w1, 0.0, s1, 0.0
+        return w2, 0.0, 0.0, s2
+    return out, s0 * q0 / out, s1 * q1 / out, s2 * q2 / out
+
+
+@_jit
+def sdf_world(code, prm, x, R, t, phi, g):
+    """Collider.sdf_world: phi (k,), g (k, 3) world, for world points x (k, 3)."""
+    for i in range(x.shape[0]):
+        p0, p1, p2 = _to_local(x[i, 0], x[i, 1], x[i, 2], R, t)
+        phi[i], g0, g1, g2 = _sdf_local(code, prm, p0, p1, p2)
+        for b in range(3):
+            g[i, b] = R[b, 0] * g0 + R[b, 1] * g1 + R[b, 2] * g2
+
+
+@_jit
+def affine_hits(code, prm, R, t, A, x0, dq, sub, rows, n, pen):
+    """The contact rows that penetrate one collider, for the near rows' affine map
+    x_i = x0_i + A_i dq (SurfaceContact._energy_fast): of the candidates ``sub`` (positions
+    into the near rows), those with phi(x_i) < 0 go into rows, their world normals into n and
+    phi into pen (buffers of len(sub)). Returns how many."""
+    w = A.shape[2]
+    nh = 0
+    for k in range(sub.shape[0]):
+        i = sub[k]
+        x0_, x1_, x2_ = x0[i, 0], x0[i, 1], x0[i, 2]
+        for c in range(w):
+            d = dq[c]
+            x0_ += A[i, 0, c] * d
+            x1_ += A[i, 1, c] * d
+            x2_ += A[i, 2, c] * d
+        p0, p1, p2 = _to_local(x0_, x1_, x2_, R, t)
+        phi, g0, g1, g2 = _sdf_local(code, prm, p0, p1, p2)
+        if phi < 0:
+            rows[nh] = i
+            pen[nh] = phi
+            for b in range(3):
+                n[nh, b] = R[b, 0] * g0 + R[b, 1] * g1 + R[b, 2] * g2
+            nh += 1
+    return nh
 
 
 @_jit

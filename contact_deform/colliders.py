@@ -34,13 +34,15 @@ def _points(p: np.ndarray) -> np.ndarray:
     return p
 
 
-def _kernel_sdf(fn, pose: Pose, x: np.ndarray, *shape):
-    """phi, grad (world) from a compiled per-point SDF kernel (``kernels``)."""
+def _kernel_sdf(collider, k, pose: Pose, x: np.ndarray):
+    """phi, grad (world) from the compiled SDF kernel (``kernels``) of a collider with a
+    ``kernel_shape``."""
     x = kernels.f64(x)
     if x.ndim != 2 or x.shape[1] != 3:
         raise ValueError(f"expected world points of shape (k, 3), got {x.shape}")
     phi, g = np.empty(len(x)), np.empty((len(x), 3))
-    fn(x, kernels.f64(pose.R), kernels.f64(pose.t), *shape, phi, g)
+    code, prm = collider.kernel_shape
+    k.sdf_world(code, prm, x, kernels.f64(pose.R), kernels.f64(pose.t), phi, g)
     return phi, g
 
 
@@ -58,6 +60,9 @@ class Collider:
     name: str = "collider"
     kind: str = "collider"
     radius: float = 0.0  # bounding radius about the collider origin [m] (reach culling)
+
+    # (shape code, parameters (3,)) of the compiled SDF (``kernels``), or None: numpy only
+    kernel_shape = None
 
     def sdf(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
@@ -100,11 +105,13 @@ class Sphere(Collider):
         g[d < _EPS] = (0.0, 0.0, 1.0)
         return d - self.r, g
 
+    @property
+    def kernel_shape(self):
+        return kernels.SPHERE, np.array([float(self.r), 0.0, 0.0])
+
     def sdf_world(self, pose, x):
         k = kernels.get()
-        if k is None:
-            return super().sdf_world(pose, x)
-        return _kernel_sdf(k.sdf_sphere, pose, x, float(self.r))
+        return super().sdf_world(pose, x) if k is None else _kernel_sdf(self, k, pose, x)
 
     def to_trimesh(self):
         return trimesh.creation.icosphere(subdivisions=3, radius=self.r)
@@ -172,11 +179,13 @@ class Box(Collider):
             grad[ii] = gi
         return phi, grad
 
+    @property
+    def kernel_shape(self):
+        return kernels.BOX, self.half_extents
+
     def sdf_world(self, pose, x):
         k = kernels.get()
-        if k is None:
-            return super().sdf_world(pose, x)
-        return _kernel_sdf(k.sdf_box, pose, x, self.half_extents)
+        return super().sdf_world(pose, x) if k is None else _kernel_sdf(self, k, pose, x)
 
     def to_trimesh(self):
         return trimesh.creation.box(extents=2 * self.half_extents)
@@ -213,11 +222,13 @@ class Capsule(Collider):
         g[d < _EPS] = (1.0, 0.0, 0.0)
         return d - self.r, g
 
+    @property
+    def kernel_shape(self):
+        return kernels.CAPSULE, np.array([float(self.r), float(self.half_length), 0.0])
+
     def sdf_world(self, pose, x):
         k = kernels.get()
-        if k is None:
-            return super().sdf_world(pose, x)
-        return _kernel_sdf(k.sdf_capsule, pose, x, float(self.r), float(self.half_length))
+        return super().sdf_world(pose, x) if k is None else _kernel_sdf(self, k, pose, x)
 
     def to_trimesh(self):
         return trimesh.creation.capsule(height=2 * self.half_length, radius=self.r, count=[24, 24])

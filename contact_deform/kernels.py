@@ -16,6 +16,9 @@ from functools import wraps
 
 import numpy as np
 
+# collider shape codes of the compiled SDF (Collider.kernel_shape)
+SPHERE, BOX, CAPSULE = 0, 1, 2
+
 _state = {"on": os.environ.get("CONTACT_DEFORM_KERNELS", "1").strip() not in ("0", "false", "off"),
           "mod": None, "error": None}
 
@@ -72,10 +75,11 @@ def warm() -> bool:
         return True
     x, R, t = np.zeros((2, 3)), np.eye(3), np.zeros(3)
     phi, g = np.empty(2), np.empty((2, 3))
-    k.sdf_sphere(x, R, t, 0.1, phi, g)
-    k.sdf_box(x, R, t, np.full(3, 0.1), phi, g)
-    k.sdf_capsule(x, R, t, 0.1, 0.1, phi, g)
+    prm = np.full(3, 0.1)
+    k.sdf_world(k.SPHERE, prm, x, R, t, phi, g)
     Ei, Ew, rows = np.zeros((2, 2), np.int64), np.zeros((2, 2)), np.arange(2, dtype=np.int64)
+    k.affine_hits(k.BOX, prm, R, t, np.zeros((2, 3, 3)), x, np.zeros(3), rows,
+                  np.empty(2, np.int64), np.empty((2, 3)), np.empty(2))
     k.embed(Ei, Ew, x, np.empty((2, 3)))
     k.max_embed_distance(Ei, Ew, rows, x, x)
     k.embed_output(Ei, Ew, x, x, np.empty((2, 3)), np.empty(2))

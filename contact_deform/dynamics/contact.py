@@ -742,27 +742,40 @@ class SurfaceContact:
         x_all = None
         E = 0.0
         hit_rows, hit_n, hit_k, hit_g = [], [], [], []
+        kn = kernels.get()
+        dq = None
         for st, cn, phi0 in zip(self.stages, self.cand_near, self.phi0_near):
             sub = cn[phi0 < motion]
             if len(sub) == 0:
                 continue
-            if x_all is None:  # every near row at once (cheaper than gathering subsets)
+            if dq is None:
                 dq = np.zeros(w)
                 dq[:-1] = q[U] - self.q0[U]
-                x_all = self.x0n + (A.reshape(-1, w) @ dq).reshape(-1, 3)
-            phi, n = st.collider.sdf_world(st.pose, x_all[sub])
-            hit = phi < 0
-            if not hit.any():
-                continue
-            pen = phi[hit]
-            rows = sub[hit]
+            shape = st.collider.kernel_shape if kn is not None else None
+            if shape is not None:  # x, the SDF and the hit test in one pass over sub
+                rows, nb_, pen = np.empty(len(sub), np.int64), np.empty((len(sub), 3)), \
+                    np.empty(len(sub))
+                nh = kn.affine_hits(shape[0], shape[1], kernels.f64(st.pose.R),
+                                    kernels.f64(st.pose.t), A, self.x0n, dq,
+                                    kernels.i64(sub), rows, nb_, pen)
+                if nh == 0:
+                    continue
+                rows, n, pen = rows[:nh], nb_[:nh], pen[:nh]
+            else:
+                if x_all is None:  # every near row at once (cheaper than gathering subsets)
+                    x_all = self.x0n + (A.reshape(-1, w) @ dq).reshape(-1, 3)
+                phi, n = st.collider.sdf_world(st.pose, x_all[sub])
+                hit = phi < 0
+                if not hit.any():
+                    continue
+                pen, rows, n = phi[hit], sub[hit], n[hit]
             ka = self.k_a[self.near[rows]]
             E += 0.5 * float(ka @ (pen * pen))
             if grad:
                 hit_rows.append(rows)
-                hit_n.append(n[hit])
+                hit_n.append(n)
                 hit_k.append(ka)
-                hit_g.append((ka * pen)[:, None] * n[hit])
+                hit_g.append((ka * pen)[:, None] * n)
         if not grad:
             return E
         if not hit_rows:
@@ -772,7 +785,6 @@ class SurfaceContact:
         else:
             rows = np.concatenate(hit_rows)
             nn, kk, gx = np.concatenate(hit_n), np.concatenate(hit_k), np.concatenate(hit_g)
-        kn = kernels.get()
         g = np.zeros(d)
         if kn is not None:  # the same sums, row by row on A (no gathered copy)
             rows = kernels.i64(rows)
