@@ -110,19 +110,24 @@ def embed(Ei, Ew, U, out):
 
 
 @_jit
+def _embed3(Ei, Ew, i, U):
+    """sum_l Ew[i, l] U[Ei[i, l]] of a 3-column U, as three scalars."""
+    s0, s1, s2 = 0.0, 0.0, 0.0
+    for l in range(Ei.shape[1]):
+        j = Ei[i, l]
+        w = Ew[i, l]
+        s0 += w * U[j, 0]
+        s1 += w * U[j, 1]
+        s2 += w * U[j, 2]
+    return s0, s1, s2
+
+
+@_jit
 def max_embed_distance(Ei, Ew, rows, U, ref):
     """max_k |sum_l Ew[r_k, l] U[Ei[r_k, l]] - ref_k| (SurfaceContact.candidate_motion)."""
-    L = Ei.shape[1]
     best = 0.0
     for k in range(rows.shape[0]):
-        i = rows[k]
-        s0, s1, s2 = 0.0, 0.0, 0.0
-        for l in range(L):
-            j = Ei[i, l]
-            w = Ew[i, l]
-            s0 += w * U[j, 0]
-            s1 += w * U[j, 1]
-            s2 += w * U[j, 2]
+        s0, s1, s2 = _embed3(Ei, Ew, rows[k], U)
         d0, d1, d2 = s0 - ref[k, 0], s1 - ref[k, 1], s2 - ref[k, 2]
         d = d0 * d0 + d1 * d1 + d2 * d2
         if d > best:
@@ -147,22 +152,6 @@ def dense_map(J, vals, rows, loc, Ad):
             v0, v1, v2 = vals[r, 0, l], vals[r, 1, l], vals[r, 2, l]
             for a in range(3):
                 Ad[i, a, c] = J[i, a, 0] * v0 + J[i, a, 1] * v1 + J[i, a, 2] * v2
-
-
-@_jit
-def dense_map_identity(vals, rows, loc, Ad):
-    """``dense_map`` with J = I (subspace only: x = x_s)."""
-    p, L = loc.shape
-    w = Ad.shape[2]
-    for i in range(p):
-        r = rows[i]
-        for a in range(3):
-            for c in range(w):
-                Ad[i, a, c] = 0.0
-        for l in range(L):
-            c = loc[i, l]
-            for a in range(3):
-                Ad[i, a, c] = vals[r, a, l]
 
 
 @_jit
@@ -193,19 +182,10 @@ def rows_project(A, rows, m, G):
 def embed_output(Ei, Ew, nodes, Un, x, un2):
     """x (k, 3) = E nodes + E Un and un2 (k,) = |E Un|^2 for every render point (the output's
     one embedding product, SurfaceContact.output); returns max un2."""
-    k, L = Ei.shape
     best = 0.0
-    for i in range(k):
-        s0, s1, s2, u0, u1, u2 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-        for l in range(L):
-            j = Ei[i, l]
-            w = Ew[i, l]
-            s0 += w * nodes[j, 0]
-            s1 += w * nodes[j, 1]
-            s2 += w * nodes[j, 2]
-            u0 += w * Un[j, 0]
-            u1 += w * Un[j, 1]
-            u2 += w * Un[j, 2]
+    for i in range(Ei.shape[0]):
+        s0, s1, s2 = _embed3(Ei, Ew, i, nodes)
+        u0, u1, u2 = _embed3(Ei, Ew, i, Un)
         x[i, 0] = s0 + u0
         x[i, 1] = s1 + u1
         x[i, 2] = s2 + u2

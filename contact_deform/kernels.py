@@ -85,7 +85,6 @@ def warm() -> bool:
     k.embed_output(Ei, Ew, x, x, np.empty((2, 3)), np.empty(2))
     A, vals = np.zeros((2, 3, 3)), np.zeros((2, 3, 2))
     k.dense_map(np.zeros((2, 3, 3)), vals, rows, Ei, A)
-    k.dense_map_identity(vals, rows, Ei, A)
     k.rows_gradient(A, rows, x, np.empty(3))
     k.rows_project(A, rows, x, np.empty((2, 2)))
     k.sq_dist(x, t, phi)

@@ -107,11 +107,11 @@ def test_dense_map_and_row_products_match_numpy():
     A = np.full((p, 3, w), np.nan)
     kn.dense_map(J, full, rows_in, loc, A)
     np.testing.assert_allclose(A, ref, rtol=1e-14, atol=1e-15)
-    kn.dense_map_identity(full, rows_in, loc, A)
-    ref_i = np.zeros((p, 3, w))
+    ref_i = np.zeros((p, 3, w))  # the identity J (no fields) gives the basis rows exactly
     for i in range(p):
         for l in range(L):
             ref_i[i, :, loc[i, l]] = vals[i, :, l]
+    kn.dense_map(np.broadcast_to(np.eye(3), (p, 3, 3)).copy(), full, rows_in, loc, A)
     np.testing.assert_array_equal(A, ref_i)
     rows = np.array([3, 7, 7, 20], np.int64)
     gx, m = rng.normal(size=(4, 3)), rng.normal(size=(4, 3))

@@ -447,11 +447,8 @@ class SurfaceContact:
             if kn is not None:  # from the full basis rows in place (no gathered copy)
                 Ad = np.empty((p, 3, w))
                 rows, loc = kernels.i64(self._basis_rows), kernels.i64(self._loc)
-                Vf = point_basis.vals_c()
-                if with_fields:
-                    kn.dense_map(kernels.f64(self.J0n), Vf, rows, loc, Ad)
-                else:
-                    kn.dense_map_identity(Vf, rows, loc, Ad)
+                # (without fields J0n is the identity: J v = v exactly)
+                kn.dense_map(kernels.f64(self.J0n), point_basis.vals_c(), rows, loc, Ad)
             else:
                 V = self.basis.vals  # (p, 3, L) on the padded dofs
                 if with_fields:
