@@ -204,3 +204,41 @@ def sq_dist(V, t, out):
     for i in range(V.shape[0]):
         d0, d1, d2 = V[i, 0] - t0, V[i, 1] - t1, V[i, 2] - t2
         out[i] = d0 * d0 + d1 * d1 + d2 * d2
+
+
+@_jit
+def elastic_energy_gradient(indptr, indices, data, f0, q, wvol, mu, lm, grad, g):
+    """The reduced stable Neo-Hookean energy (returned) and, with ``grad``, its gradient
+    into g (d,) (zeroed here) on the cubature elements (dynamics.reduced.ReducedElastic
+    .energy_gradient): vec F = G q + f0 with G (9c, d) as csr (indptr, indices, data)."""
+    c = wvol.shape[0]
+    if grad:
+        for j in range(g.shape[0]):
+            g[j] = 0.0
+    F = np.empty(9)
+    E = 0.0
+    for e in range(c):
+        for a in range(9):
+            r = 9 * e + a
+            s = f0[r]
+            for k in range(indptr[r], indptr[r + 1]):
+                s += data[k] * q[indices[k]]
+            F[a] = s
+        a_, b_, c_, d_, e_, f_, g_, h_, i_ = F[0], F[1], F[2], F[3], F[4], F[5], F[6], F[7], F[8]
+        C0, C1, C2 = e_ * i_ - f_ * h_, f_ * g_ - d_ * i_, d_ * h_ - e_ * g_
+        C3, C4, C5 = c_ * h_ - b_ * i_, a_ * i_ - c_ * g_, b_ * g_ - a_ * h_
+        C6, C7, C8 = b_ * f_ - c_ * e_, c_ * d_ - a_ * f_, a_ * e_ - b_ * d_
+        J = a_ * C0 + b_ * C1 + c_ * C2
+        Ic = 0.0
+        for a in range(9):
+            Ic += F[a] * F[a]
+        E += wvol[e] * (0.5 * mu * (Ic - 3.0) - mu * (J - 1.0) + 0.5 * lm * (J - 1.0) ** 2)
+        if grad:  # g += G_e^T (w P_e), P = mu F + (lm (J - 1) - mu) cof F
+            k_ = lm * (J - 1.0) - mu
+            C = (C0, C1, C2, C3, C4, C5, C6, C7, C8)
+            for a in range(9):
+                r = 9 * e + a
+                wp = wvol[e] * (mu * F[a] + k_ * C[a])
+                for k in range(indptr[r], indptr[r + 1]):
+                    g[indices[k]] += data[k] * wp
+    return E

@@ -88,6 +88,8 @@ def warm() -> bool:
     k.rows_gradient(A, rows, x, np.empty(3))
     k.rows_project(A, rows, x, np.empty((2, 2)))
     k.sq_dist(x, t, phi)
+    k.elastic_energy_gradient(np.zeros(19, np.int64), np.zeros(0, np.int64), np.zeros(0),
+                              np.zeros(18), np.zeros(3), np.ones(2), 1.0, 1.0, True, np.empty(3))
     _state["warm"] = True
     return True
 

@@ -186,3 +186,24 @@ def test_fem_ground_truth_runs_on_the_numpy_sdf():
     assert r1.converged and r1.iterations == r0.iterations
     np.testing.assert_array_equal(r1.x, r0.x)
     assert kernels.enabled() == (kn is not None)  # switched back on after the solve
+
+
+@needs_kernels
+@pytest.mark.parametrize("scene_name", ["hand", "duck"])
+def test_reduced_elastic_kernel_matches_numpy(scene_name):
+    """ReducedElastic.energy / energy_gradient by the compiled kernel and by numpy (whose
+    gradient test_dynamics checks against finite differences) at a random state."""
+    from contact_deform.dynamics.reduced import ReducedElastic
+    from contact_deform.scenes import build_scene
+
+    sc = build_scene(scene_name, "small")
+    el, _ = ReducedElastic.with_cubature(sc.mesh, sc.material, sc.subspace, 40)
+    q = sc.subspace.rest_state() + np.random.default_rng(5).normal(scale=0.02,
+                                                                   size=sc.subspace.n_dof)
+    E1, g1 = el.energy_gradient(q)
+    with kernels.using(False):
+        E0, g0 = el.energy_gradient(q)
+        e0 = el.energy(q)
+    assert E0 > 0 and E1 == pytest.approx(E0, rel=1e-12)
+    assert el.energy(q) == pytest.approx(e0, rel=1e-12)
+    np.testing.assert_allclose(g1, g0, rtol=0, atol=1e-12 * np.abs(g0).max())

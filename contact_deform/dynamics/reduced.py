@@ -22,11 +22,13 @@ import numpy as np
 import scipy.optimize
 import scipy.sparse as sp
 
+from .. import kernels
 from ..errors import SolverError
 from ..fem.elastic import ElasticModel
 from ..fem.material import Material
 from ..mesh import TetMesh
 from ..subspace.base import FRAME, LinearSubspace
+from .basis import PointBasis
 
 
 def deformation_operator(model: ElasticModel) -> sp.csr_matrix:
@@ -172,10 +174,10 @@ class ReducedElastic:
         self.f0 = S @ subspace.offset  # (9c,)
         self.GT = self.G.T.tocsr()  # (d, 9c)
         self.wvol = self.model.wvol  # (c,) weight x rest volume [m^3]
-        from .contact import PointBasis
-
         pb = PointBasis.from_csr(self.G, self.f0, block=9)
         self.Gd = pb.dense()  # (c, 9, d) dense G
+        # (indptr, indices, data, f0, wvol) of G for the compiled energy (``_kernel``)
+        self._csr = None
         # the Hessian by groups of elements touching the same dofs: each group one GEMM on
         # its own dofs (an element's F depends on ~1/8 of the hand's dofs), scattered once
         d = self.G.shape[1]
@@ -229,11 +231,33 @@ class ReducedElastic:
             return psi, None
         return psi, mu * Fv + (lm * (J - 1.0) - mu)[:, None] * C.reshape(-1, 9)
 
+    def _kernel(self, q: np.ndarray, grad: bool):
+        """(E, g or None) by the compiled kernel (``kernels``), or None without it."""
+        kn = kernels.get()
+        if kn is None:
+            return None
+        G = self.G
+        if self._csr is None:
+            self._csr = (kernels.i64(G.indptr), kernels.i64(G.indices), kernels.f64(G.data),
+                         kernels.f64(self.f0), kernels.f64(self.wvol))
+        ip, ix, dv, f0, wv = self._csr
+        g = np.empty(G.shape[1])
+        E = kn.elastic_energy_gradient(ip, ix, dv, f0, kernels.f64(q), wv,
+                                       float(self.model.law.mu), float(self.model.law.lam_),
+                                       grad, g)
+        return float(E), (g if grad else None)
+
     def energy(self, q: np.ndarray) -> float:
+        k = self._kernel(q, False)
+        if k is not None:
+            return k[0]
         psi, _ = self._psi_P(self.deformation_gradients(q), False)
         return float(self.wvol @ psi)
 
     def energy_gradient(self, q: np.ndarray) -> tuple[float, np.ndarray]:
+        k = self._kernel(q, True)
+        if k is not None:
+            return k
         psi, P = self._psi_P(self.deformation_gradients(q), True)
         return float(self.wvol @ psi), self.GT @ (self.wvol[:, None] * P).ravel()
 
