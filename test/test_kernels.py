@@ -142,6 +142,7 @@ def test_simulation_is_the_same_with_and_without_kernels(tmp_path, scene_name, c
              for i, c in enumerate(colliders)}
     cfg = SimConfig.load(scene=scene_name).replace(cubature_elements=60)
     sims = {on: Simulator(sc, load_fields(sc, paths), cfg) for on in (True, False)}
+    compiled = {n: len(f.signatures) for n, f in vars(kn).items() if hasattr(f, "signatures")}
     worst, touched = 0.0, 0
     for i in range(90):
         res = {}
@@ -159,6 +160,10 @@ def test_simulation_is_the_same_with_and_without_kernels(tmp_path, scene_name, c
         worst = max(worst, float(np.abs(a.vertices - b.vertices).max()))
     assert touched >= 20
     assert worst < 1e-9, worst
+    # warm() (at Simulator construction) compiled every kernel the steps use: no step paid
+    # for a compile (a stall of seconds at the first contact otherwise)
+    assert {n: len(f.signatures) for n, f in vars(kn).items() if hasattr(f, "signatures")} \
+        == compiled
 
 
 def test_fem_ground_truth_runs_on_the_numpy_sdf():
