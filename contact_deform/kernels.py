@@ -11,6 +11,7 @@ Switch: the environment variable ``CONTACT_DEFORM_KERNELS=0`` (off for the proce
 from __future__ import annotations
 
 import os
+import warnings
 from contextlib import contextmanager
 from functools import wraps
 
@@ -31,7 +32,7 @@ def get():
     if mod is None:
         try:
             from . import _kernels_nb as mod
-        except ImportError as exc:  # no numba (or a broken one): the numpy path
+        except Exception as exc:  # noqa: BLE001 - no numba (or a broken one): numpy path
             _state["error"] = f"{type(exc).__name__}: {exc}"
             mod = False
         _state["mod"] = mod
@@ -73,6 +74,19 @@ def warm() -> bool:
         return False
     if _state.get("warm"):
         return True
+    try:
+        _compile_all(k)
+    except Exception as exc:  # noqa: BLE001 - a kernel that does not compile: numpy path
+        _state["mod"], _state["error"] = False, f"{type(exc).__name__}: {exc}"
+        warnings.warn(f"contact_deform.kernels: compiling failed ({_state['error']}); the step "
+                      "runs on numpy", RuntimeWarning, stacklevel=2)
+        return False
+    _state["warm"] = True
+    return True
+
+
+def _compile_all(k) -> None:
+    """Call every kernel once on tiny inputs of the step's types (``warm``)."""
     x, R, t = np.zeros((2, 3)), np.eye(3), np.zeros(3)
     phi, g = np.empty(2), np.empty((2, 3))
     prm = np.full(3, 0.1)
@@ -90,8 +104,6 @@ def warm() -> bool:
     k.sq_dist(x, t, phi)
     k.elastic_energy_gradient(np.zeros(19, np.int64), np.zeros(0, np.int64), np.zeros(0),
                               np.zeros(18), np.zeros(3), np.ones(2), 1.0, 1.0, True, np.empty(3))
-    _state["warm"] = True
-    return True
 
 
 def numpy_only(fn):

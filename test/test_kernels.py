@@ -29,6 +29,28 @@ def test_switch_and_warm():
     assert kernels.enabled() == (kn is not None)
 
 
+def test_a_kernel_that_fails_to_compile_leaves_the_numpy_path(monkeypatch):
+    """warm() on a kernels module whose compile raises: a warning, the error recorded, and
+    every caller on numpy from then on (the simulation goes on)."""
+    class Broken:
+        SPHERE, BOX, CAPSULE = 0, 1, 2
+
+        def __getattr__(self, name):
+            def fail(*a, **kw):
+                raise RuntimeError("LLVM says no")
+            return fail
+
+    monkeypatch.setitem(kernels._state, "on", True)
+    monkeypatch.setitem(kernels._state, "mod", Broken())
+    monkeypatch.setitem(kernels._state, "warm", False)
+    monkeypatch.setitem(kernels._state, "error", None)
+    with pytest.warns(RuntimeWarning, match="LLVM says no"):
+        assert kernels.warm() is False
+    assert kernels.get() is None and "LLVM says no" in kernels.error()
+    phi, _ = Sphere(0.1).sdf_world(Pose(np.eye(3), np.zeros(3)), np.array([[0.2, 0.0, 0.0]]))
+    assert phi[0] == pytest.approx(0.1)
+
+
 @needs_kernels
 @pytest.mark.parametrize("col", [Sphere(0.02), Box(np.array([0.02, 0.01, 0.015])),
                                  Capsule(0.008, 0.02)], ids=["sphere", "box", "capsule"])
