@@ -68,33 +68,6 @@ def sdf_world(code, prm, x, R, t, phi, g):
 
 
 @_jit
-def affine_hits(code, prm, R, t, A, x0, dq, sub, rows, n, pen):
-    """The contact rows that penetrate one collider, for the near rows' affine map
-    x_i = x0_i + A_i dq (SurfaceContact._energy_fast): of the candidates ``sub`` (positions
-    into the near rows), those with phi(x_i) < 0 go into rows, their world normals into n and
-    phi into pen (buffers of len(sub)). Returns how many."""
-    w = A.shape[2]
-    nh = 0
-    for k in range(sub.shape[0]):
-        i = sub[k]
-        x0_, x1_, x2_ = x0[i, 0], x0[i, 1], x0[i, 2]
-        for c in range(w):
-            d = dq[c]
-            x0_ += A[i, 0, c] * d
-            x1_ += A[i, 1, c] * d
-            x2_ += A[i, 2, c] * d
-        p0, p1, p2 = _to_local(x0_, x1_, x2_, R, t)
-        phi, g0, g1, g2 = _sdf_local(code, prm, p0, p1, p2)
-        if phi < 0:
-            rows[nh] = i
-            pen[nh] = phi
-            for b in range(3):
-                n[nh, b] = R[b, 0] * g0 + R[b, 1] * g1 + R[b, 2] * g2
-            nh += 1
-    return nh
-
-
-@_jit
 def embed(Ei, Ew, U, out):
     """out (p, c) = sum_l Ew[i, l] U[Ei[i, l]] (contact._embed_apply; padding: a zero row)."""
     p, L = Ei.shape
@@ -136,46 +109,89 @@ def max_embed_distance(Ei, Ew, rows, U, ref):
 
 
 @_jit
-def dense_map(J, vals, rows, loc, Ad):
-    """Ad (p, 3, w) (zeroed here) with Ad[i, :, loc[i, l]] = J_i vals[rows[i], :, l]: the near
-    rows' affine map x = x0 + A (q - q0)_U (SurfaceContact); J (p, 3, 3), vals the full
-    padded basis (k, 3, L0), loc (p, L) with L <= L0 (the rows' entries past L are padding)."""
-    p, L = loc.shape
-    w = Ad.shape[2]
-    for i in range(p):
-        r = rows[i]
-        for a in range(3):
-            for c in range(w):
-                Ad[i, a, c] = 0.0
-        for l in range(L):
-            c = loc[i, l]
-            v0, v1, v2 = vals[r, 0, l], vals[r, 1, l], vals[r, 2, l]
-            for a in range(3):
-                Ad[i, a, c] = J[i, a, 0] * v0 + J[i, a, 1] * v1 + J[i, a, 2] * v2
+def _map_row(J, vals, r, loc, i, dq):
+    """J_i (V_r dq[loc_i]): row i of the near rows' affine map x = x0 + J0 B (q - q0)_U
+    applied to dq (|U| + 1,), from the basis row r in place (vals (k, 3, L0), loc (p, L)
+    positions into dq; the padding entries point at dq's last, zero, entry)."""
+    v0, v1, v2 = 0.0, 0.0, 0.0
+    for l in range(loc.shape[1]):
+        d = dq[loc[i, l]]
+        v0 += vals[r, 0, l] * d
+        v1 += vals[r, 1, l] * d
+        v2 += vals[r, 2, l] * d
+    return (J[i, 0, 0] * v0 + J[i, 0, 1] * v1 + J[i, 0, 2] * v2,
+            J[i, 1, 0] * v0 + J[i, 1, 1] * v1 + J[i, 1, 2] * v2,
+            J[i, 2, 0] * v0 + J[i, 2, 1] * v1 + J[i, 2, 2] * v2)
 
 
 @_jit
-def rows_gradient(A, rows, gx, g):
-    """g (w,) = sum_k A_rk^T gx_k over rows r of the affine map A (p, 3, w); zeroed here."""
-    w = A.shape[2]
-    for c in range(w):
+def affine_points(J, vals, brow, loc, x0, dq, out):
+    """out (p, 3) = x0 + J0 B dq at every near row (SurfaceContact._energy_fast)."""
+    for i in range(x0.shape[0]):
+        a, b, c = _map_row(J, vals, brow[i], loc, i, dq)
+        out[i, 0] = x0[i, 0] + a
+        out[i, 1] = x0[i, 1] + b
+        out[i, 2] = x0[i, 2] + c
+
+
+@_jit
+def affine_hits(code, prm, R, t, J, vals, brow, loc, x0, dq, sub, rows, n, pen):
+    """The contact rows that penetrate one collider (SurfaceContact._energy_fast): of the
+    candidates ``sub`` (positions into the near rows), those with phi(x_i) < 0 at
+    x_i = x0_i + J0_i B_i dq go into rows, their world normals into n and phi into pen
+    (buffers of len(sub)). Returns how many."""
+    nh = 0
+    for k in range(sub.shape[0]):
+        i = sub[k]
+        a, b, c = _map_row(J, vals, brow[i], loc, i, dq)
+        p0, p1, p2 = _to_local(x0[i, 0] + a, x0[i, 1] + b, x0[i, 2] + c, R, t)
+        phi, g0, g1, g2 = _sdf_local(code, prm, p0, p1, p2)
+        if phi < 0:
+            rows[nh] = i
+            pen[nh] = phi
+            for e in range(3):
+                n[nh, e] = R[e, 0] * g0 + R[e, 1] * g1 + R[e, 2] * g2
+            nh += 1
+    return nh
+
+
+@_jit
+def _jt(J, i, v, k):
+    """J_i^T v_k as three scalars."""
+    return (J[i, 0, 0] * v[k, 0] + J[i, 1, 0] * v[k, 1] + J[i, 2, 0] * v[k, 2],
+            J[i, 0, 1] * v[k, 0] + J[i, 1, 1] * v[k, 1] + J[i, 2, 1] * v[k, 2],
+            J[i, 0, 2] * v[k, 0] + J[i, 1, 2] * v[k, 1] + J[i, 2, 2] * v[k, 2])
+
+
+@_jit
+def rows_gradient(J, vals, brow, loc, rows, gx, g):
+    """g (|U| + 1,) = sum_k (J0 B)_rk^T gx_k over the hit rows r (zeroed here; the last entry
+    takes the padding)."""
+    for c in range(g.shape[0]):
         g[c] = 0.0
     for k in range(rows.shape[0]):
         i = rows[k]
-        x0, x1, x2 = gx[k, 0], gx[k, 1], gx[k, 2]
-        for c in range(w):
-            g[c] += x0 * A[i, 0, c] + x1 * A[i, 1, c] + x2 * A[i, 2, c]
+        r = brow[i]
+        y0, y1, y2 = _jt(J, i, gx, k)
+        for l in range(loc.shape[1]):
+            g[loc[i, l]] += vals[r, 0, l] * y0 + vals[r, 1, l] * y1 + vals[r, 2, l] * y2
 
 
 @_jit
-def rows_project(A, rows, m, G):
-    """G (k, w - 1) = m_k^T A_rk without the padding column (the Gauss-Newton rows)."""
-    w = A.shape[2]
+def rows_project(J, vals, brow, loc, rows, m, G):
+    """G (k, |U|) = m_k^T (J0 B)_rk on the near rows' dofs U (the Gauss-Newton rows; the
+    padding entries, at |U|, are left out); zeroed here."""
+    u = G.shape[1]
     for k in range(rows.shape[0]):
+        for c in range(u):
+            G[k, c] = 0.0
         i = rows[k]
-        m0, m1, m2 = m[k, 0], m[k, 1], m[k, 2]
-        for c in range(w - 1):
-            G[k, c] = m0 * A[i, 0, c] + m1 * A[i, 1, c] + m2 * A[i, 2, c]
+        r = brow[i]
+        y0, y1, y2 = _jt(J, i, m, k)
+        for l in range(loc.shape[1]):
+            c = loc[i, l]
+            if c < u:
+                G[k, c] += vals[r, 0, l] * y0 + vals[r, 1, l] * y1 + vals[r, 2, l] * y2
 
 
 @_jit

@@ -92,15 +92,16 @@ def _compile_all(k) -> None:
     prm = np.full(3, 0.1)
     k.sdf_world(k.SPHERE, prm, x, R, t, phi, g)
     Ei, Ew, rows = np.zeros((2, 2), np.int64), np.zeros((2, 2)), np.arange(2, dtype=np.int64)
-    k.affine_hits(k.BOX, prm, R, t, np.zeros((2, 3, 3)), x, np.zeros(3), rows,
-                  np.empty(2, np.int64), np.empty((2, 3)), np.empty(2))
+    J, vals = np.zeros((2, 3, 3)), np.zeros((2, 3, 2))
+    amap = (J, vals, rows, Ei)  # (J0, basis rows, their positions, loc): A = J0 B
+    k.affine_hits(k.BOX, prm, R, t, *amap, x, np.zeros(3), rows, np.empty(2, np.int64),
+                  np.empty((2, 3)), np.empty(2))
+    k.affine_points(*amap, x, np.zeros(3), np.empty((2, 3)))
     k.embed(Ei, Ew, x, np.empty((2, 3)))
     k.max_embed_distance(Ei, Ew, rows, x, x)
     k.embed_output(Ei, Ew, x, x, np.empty((2, 3)), np.empty(2))
-    A, vals = np.zeros((2, 3, 3)), np.zeros((2, 3, 2))
-    k.dense_map(np.zeros((2, 3, 3)), vals, rows, Ei, A)
-    k.rows_gradient(A, rows, x, np.empty(3))
-    k.rows_project(A, rows, x, np.empty((2, 2)))
+    k.rows_gradient(*amap, rows, x, np.empty(3))
+    k.rows_project(*amap, rows, x, np.empty((2, 2)))
     k.sq_dist(x, t, phi)
     k.elastic_energy_gradient(np.zeros(19, np.int64), np.zeros(0, np.int64), np.zeros(0),
                               np.zeros(18), np.zeros(3), np.ones(2), 1.0, 1.0, True, np.empty(3))

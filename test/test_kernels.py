@@ -108,8 +108,11 @@ def test_embedding_kernels_match_the_sparse_product():
 
 
 @needs_kernels
-def test_dense_map_and_row_products_match_numpy():
-    """The near rows' affine map A (p, 3, |U| + 1) and the energy's sums over hit rows."""
+def test_affine_map_kernels_match_the_dense_map():
+    """The near rows' affine map x = x0 + A dq, A = J0 B on the rows' dofs U, applied by the
+    kernels from its factors (J0, the basis rows in place, their positions in U) against the
+    dense (p, 3, |U| + 1) array the numpy path builds: the points, the hit test against a
+    box, and the energy's sums over hit rows."""
     rng = np.random.default_rng(4)
     p, L, w = 30, 5, 12
     loc = np.stack([rng.choice(w - 1, L, replace=False) for _ in range(p)]).astype(np.int64)
@@ -117,32 +120,47 @@ def test_dense_map_and_row_products_match_numpy():
     vals = rng.normal(size=(p, 3, L))
     vals[:, :, -1] = 0.0
     J = rng.normal(size=(p, 3, 3))
-    ref = np.zeros((p, 3, w))
+    A = np.zeros((p, 3, w))  # the numpy path's dense map
     V = np.matmul(J, vals)
     for i in range(p):
         for l in range(L):
-            ref[i, :, loc[i, l]] = V[i, :, l]
-    # the kernel reads the rows in place from a full basis (more rows, one more padding slot)
-    full = rng.normal(size=(3 * p, 3, L + 1))
-    rows_in = rng.permutation(3 * p)[:p].astype(np.int64)
-    full[rows_in, :, :L] = vals
-    A = np.full((p, 3, w), np.nan)
-    kn.dense_map(J, full, rows_in, loc, A)
-    np.testing.assert_allclose(A, ref, rtol=1e-14, atol=1e-15)
-    ref_i = np.zeros((p, 3, w))  # the identity J (no fields) gives the basis rows exactly
-    for i in range(p):
-        for l in range(L):
-            ref_i[i, :, loc[i, l]] = vals[i, :, l]
-    kn.dense_map(np.broadcast_to(np.eye(3), (p, 3, 3)).copy(), full, rows_in, loc, A)
-    np.testing.assert_array_equal(A, ref_i)
+            A[i, :, loc[i, l]] = V[i, :, l]
+    # the kernels read the rows in place from a full basis (more rows, one more padding slot)
+    full = np.zeros((3 * p, 3, L + 1))
+    brow = rng.permutation(3 * p)[:p].astype(np.int64)
+    full[brow, :, :L] = vals
+    full[np.setdiff1d(np.arange(3 * p), brow)] = rng.normal(size=(2 * p, 3, L + 1))
+    amap = (J, full, brow, loc)
+    x0 = rng.normal(scale=0.01, size=(p, 3))
+    dq = np.append(rng.normal(scale=0.01, size=w - 1), 0.0)
+    ref = x0 + (A.reshape(-1, w) @ dq).reshape(-1, 3)
+    x = np.empty((p, 3))
+    kn.affine_points(*amap, x0, dq, x)
+    np.testing.assert_allclose(x, ref, rtol=0, atol=1e-15)
+    # the hits against a box, as Box.sdf_world on the dense map's points
+    box, P = Box(np.array([0.03, 0.025, 0.035])), _pose(6)
+    code, prm = box.kernel_shape
+    sub = np.arange(0, p, 2, dtype=np.int64)
+    rows, nrm, pen = np.empty(len(sub), np.int64), np.empty((len(sub), 3)), np.empty(len(sub))
+    P = Pose(P.R, ref.mean(axis=0))
+    nh = kn.affine_hits(code, prm, P.R.copy(), P.t.copy(), *amap, x0, dq, sub, rows, nrm, pen)
+    with kernels.using(False):
+        phi0, n0 = box.sdf_world(P, ref[sub])
+    hit = phi0 < 0
+    assert 0 < nh < len(sub) and nh == hit.sum()
+    np.testing.assert_array_equal(rows[:nh], sub[hit])
+    np.testing.assert_allclose(pen[:nh], phi0[hit], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(nrm[:nh], n0[hit], rtol=0, atol=1e-14)
+    # the gradient and the Gauss-Newton rows over hit rows (a row may repeat)
     rows = np.array([3, 7, 7, 20], np.int64)
     gx, m = rng.normal(size=(4, 3)), rng.normal(size=(4, 3))
     g = np.empty(w)
-    kn.rows_gradient(ref, rows, gx, g)
-    np.testing.assert_allclose(g, gx.ravel() @ ref[rows].reshape(-1, w), rtol=1e-13, atol=1e-14)
-    G = np.empty((4, w - 1))
-    kn.rows_project(ref, rows, m, G)
-    np.testing.assert_allclose(G, np.matmul(m[:, None, :], ref[rows])[:, 0, :-1], rtol=1e-13,
+    kn.rows_gradient(*amap, rows, gx, g)
+    np.testing.assert_allclose(g[:-1], (gx.ravel() @ A[rows].reshape(-1, w))[:-1], rtol=1e-13,
+                               atol=1e-14)
+    G = np.full((4, w - 1), np.nan)
+    kn.rows_project(*amap, rows, m, G)
+    np.testing.assert_allclose(G, np.matmul(m[:, None, :], A[rows])[:, 0, :-1], rtol=1e-13,
                                atol=1e-14)
 
 

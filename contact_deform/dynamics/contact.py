@@ -408,6 +408,7 @@ class SurfaceContact:
         # compiled path reads them in place)
         self._point_basis, self._basis_rows, self._basis = point_basis, active[self.near], None
         self._fast = None
+        self._kn = None
         self.q0 = None  # the state at xs0 (set by the caller: enables the composed map)
         pos = -np.ones(len(active), np.int64)
         pos[self.near] = np.arange(len(self.near))
@@ -442,21 +443,21 @@ class SurfaceContact:
                 b = float(np.sqrt(((self.J0n - np.eye(3)) ** 2).sum(axis=(1, 2)).max(initial=0.0)))
             else:  # subspace only: x = x_s
                 a, b = 0.0, 0.0
-            # scattered into (p, 3, |U| + 1): the last column takes the padding (zeros)
             w = len(U) + 1
-            if kn is not None:  # from the full basis rows in place (no gathered copy)
-                Ad = np.empty((p, 3, w))
-                rows, loc = kernels.i64(self._basis_rows), kernels.i64(self._loc)
-                # (without fields J0n is the identity: J v = v exactly)
-                kn.dense_map(kernels.f64(self.J0n), point_basis.vals_c(), rows, loc, Ad)
-            else:
+            if kn is not None:
+                # the compiled kernels apply A = J0 B row by row from its factors, the basis
+                # rows read in place (no (p, 3, |U| + 1) array; without fields J0 = I)
+                Amap = (kernels.f64(self.J0n), point_basis.vals_c(),
+                        kernels.i64(self._basis_rows), kernels.i64(self._loc))
+                self._kn = kn  # the map's kernels, whatever the switch says later
+            else:  # scattered into (p, 3, |U| + 1): the last column takes the padding (zeros)
                 V = self.basis.vals  # (p, 3, L) on the padded dofs
                 if with_fields:
                     V = np.matmul(self.J0n, V)
                 flat = (np.arange(0, 3 * p * w, w).reshape(p, 3, 1) + self._loc[:, None, :]).ravel()
-                Ad = np.zeros((p, 3, w))
-                Ad.ravel()[flat] = V.ravel()
-            self._fast = [Ad, a, b, col_max]
+                Amap = np.zeros((p, 3, w))
+                Amap.ravel()[flat] = V.ravel()
+            self._fast = [Amap, a, b, col_max]
         self.x_near = None  # (|near|, 3) the near rows' x at the last ``final`` / ``output``
         self.umax = 0.0
 
@@ -728,18 +729,18 @@ class SurfaceContact:
         return E, g, (np.arange(d), self.basis.gram(rows, m[:, :, None]))
 
     def _energy_fast(self, q: np.ndarray, grad: bool, motion: float):
-        """``energy`` on the affine map x = x0 + A (q - q0)_U of the near rows (A dense on
-        their dofs U: one GEMV). Only the rows that can penetrate go through the SDF:
+        """``energy`` on the affine map x = x0 + A (q - q0)_U of the near rows (A = J0 B dense on
+        their dofs U: one GEMV; with the compiled kernels, applied from its factors). Only the rows that can penetrate go through the SDF:
         |x - x0| <= motion and the SDF is 1-Lipschitz, so a row with phi(x0) >= motion has
         phi(x) >= 0 (no energy, gradient or Hessian)."""
-        A = self._fast[0]  # (p, 3, |U| + 1), the last column zero (padding)
+        A = self._fast[0]  # (p, 3, |U| + 1), the last column zero (padding), or its factors
+        kn = self._kn if isinstance(A, tuple) else None  # factors: (J0, vals, rows, loc)
         U = self._U
         w = len(U) + 1
         d = self._point_basis.n_dof
         x_all = None
         E = 0.0
         hit_rows, hit_n, hit_k, hit_g = [], [], [], []
-        kn = kernels.get()
         dq = None
         for st, cn, phi0 in zip(self.stages, self.cand_near, self.phi0_near):
             sub = cn[phi0 < motion]
@@ -753,13 +754,16 @@ class SurfaceContact:
                 rows, nb_, pen = np.empty(len(sub), np.int64), np.empty((len(sub), 3)), \
                     np.empty(len(sub))
                 nh = kn.affine_hits(shape[0], shape[1], kernels.f64(st.pose.R),
-                                    kernels.f64(st.pose.t), A, self.x0n, dq,
+                                    kernels.f64(st.pose.t), *A, self.x0n, dq,
                                     kernels.i64(sub), rows, nb_, pen)
                 if nh == 0:
                     continue
                 rows, n, pen = rows[:nh], nb_[:nh], pen[:nh]
             else:
-                if x_all is None:  # every near row at once (cheaper than gathering subsets)
+                if x_all is None and kn is not None:  # a collider without a kernel SDF
+                    x_all = np.empty_like(self.x0n)
+                    kn.affine_points(*A, self.x0n, dq, x_all)
+                elif x_all is None:  # every near row at once (cheaper than gathering subsets)
                     x_all = self.x0n + (A.reshape(-1, w) @ dq).reshape(-1, 3)
                 phi, n = st.collider.sdf_world(st.pose, x_all[sub])
                 hit = phi < 0
@@ -783,10 +787,10 @@ class SurfaceContact:
             rows = np.concatenate(hit_rows)
             nn, kk, gx = np.concatenate(hit_n), np.concatenate(hit_k), np.concatenate(hit_g)
         g = np.zeros(d)
-        if kn is not None:  # the same sums, row by row on A (no gathered copy)
+        if kn is not None:  # the same sums, row by row from A's factors
             rows = kernels.i64(rows)
             gw = np.empty(w)
-            kn.rows_gradient(A, rows, kernels.f64(gx), gw)
+            kn.rows_gradient(*A, rows, kernels.f64(gx), gw)
             g[U] = gw[:-1]
             if self.hessian_rows and len(rows) > self.hessian_rows:
                 sel = _strided(len(rows), self.hessian_rows)
@@ -794,7 +798,7 @@ class SurfaceContact:
                 nn, rows = nn[sel], rows[sel]
             m = nn * np.sqrt(kk)[:, None]
             G = np.empty((len(rows), w - 1))
-            kn.rows_project(A, rows, kernels.f64(m), G)
+            kn.rows_project(*A, rows, kernels.f64(m), G)
             return E, g, (U, G.T @ G)
         # g = sum over the hit rows of A_i^T g_x,i
         Ar = A[rows]  # (p, 3, |U| + 1), gathered once
