@@ -201,6 +201,13 @@ def run_steps(sim, scene_name: str, collider: str, times, timed: TimedField | No
     return {**{k: np.asarray(v) for k, v in rec.items()}, "last": last}
 
 
+def contact_frames(st: dict) -> np.ndarray:
+    """(n,) bool: the frames of a ``run_steps`` record the figures use, those in contact
+    (every frame where none was)."""
+    c = st["contact"]
+    return c if c.any() else np.ones(len(c), bool)
+
+
 def run_idle(sim, n: int) -> dict:
     """n steps after reset: every collider parked far away (nothing in reach)."""
     sim.reset()
@@ -312,23 +319,23 @@ def bench_scene(name: str, opt: BenchOptions, model_dir: Path, pubs) -> dict:
     times, warm = _window(name, col, opt.steps, sim.config.dt)
     st = run_steps(sim, name, col, times, fields[col], warm)
     idle = run_idle(sim, opt.no_contact_steps)
-    c = st["contact"]
-    wall = st["wall"][c] if c.any() else st["wall"]
+    c = contact_frames(st)
+    wall = st["wall"][c]
     out = {
         "variant": scene.variant, "collider": col, "field": label,
         "field_checkpoint": str(paths[col]),
         "surface_vertices": int(scene.surface.n_vertices), "tet_nodes": int(scene.mesh.n_nodes),
         "n_dof": int(scene.subspace.n_dof), "steps_timed": int(len(st["wall"])),
-        "steps_in_contact": int(c.sum()), "steps_not_ok": int((~st["ok"]).sum()),
+        "steps_in_contact": int(st["contact"].sum()), "steps_not_ok": int((~st["ok"]).sum()),
         "steps_fallback": int(st["fallback"].sum()),
         "step_ms_median": _ms(wall)["median"], "step_ms_p99": _ms(wall)["p99"],
-        "step_cpu_ms_median": _ms(st["cpu"][c] if c.any() else st["cpu"])["median"],
-        "step_cpu_ms_p99": _ms(st["cpu"][c] if c.any() else st["cpu"])["p99"],
+        "step_cpu_ms_median": _ms(st["cpu"][c])["median"],
+        "step_cpu_ms_p99": _ms(st["cpu"][c])["p99"],
         "no_contact_step_ms_median": _ms(idle["wall"])["median"],
         "no_contact_step_cpu_ms_median": _ms(idle["cpu"])["median"],
-        "field_ms_median": _ms(st["field"][c] if c.any() else st["field"])["median"],
-        "field_cpu_ms_median": _ms(st["field_cpu"][c] if c.any() else st["field_cpu"])["median"],
-        "points_evaluated": int(np.median(st["points"][c] if c.any() else st["points"])),
+        "field_ms_median": _ms(st["field"][c])["median"],
+        "field_cpu_ms_median": _ms(st["field_cpu"][c])["median"],
+        "points_evaluated": int(np.median(st["points"][c])),
         "field_timing": "TimedField wrapper around the runtime's prepare + evaluate, inside step()",
     }
     out["no_contact_ratio"] = out["no_contact_step_ms_median"] / out["step_ms_median"]
@@ -338,7 +345,7 @@ def bench_scene(name: str, opt: BenchOptions, model_dir: Path, pubs) -> dict:
         sim.reset()
         with kernels.using(False):
             st0 = run_steps(sim, name, col, times, fields[col], warm)
-        w0 = st0["wall"][st0["contact"]] if st0["contact"].any() else st0["wall"]
+        w0 = st0["wall"][contact_frames(st0)]
         out["step_ms_median_numpy"] = _ms(w0)["median"]
         out["step_ms_p99_numpy"] = _ms(w0)["p99"]
         out["kernels_speedup"] = out["step_ms_median_numpy"] / out["step_ms_median"]
@@ -396,7 +403,7 @@ def bench_scaling(opt: BenchOptions, model_dir: Path) -> dict:
             sim = Simulator(scene, {"cube": timed}, SimConfig.load(scene="hand"))
             times, warm = _window("hand", "cube", opt.steps, sim.config.dt)
             st = run_steps(sim, "hand", "cube", times, timed, warm)
-            c = st["contact"] if st["contact"].any() else np.ones(len(st["wall"]), bool)
+            c = contact_frames(st)
             rows.append({"render_spacing": float(s), "surface_vertices": int(scene.surface.n_vertices),
                          "points_within_reach": int(np.median(st["points"][c])),
                          "step_ms_median": _ms(st["wall"][c])["median"],

@@ -72,7 +72,11 @@ class Collider:
         return self.sdf(p)[0] < 0
 
     def sdf_world(self, pose: Pose, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """phi (k,), grad (k, 3) in the world frame, for world points x (k, 3)."""
+        """phi (k,), grad (k, 3) in the world frame, for world points x (k, 3) (the compiled
+        kernel for a collider with a ``kernel_shape`` while the kernels are on)."""
+        k = kernels.get() if self.kernel_shape is not None else None
+        if k is not None:
+            return _kernel_sdf(self, k, pose, x)
         phi, g = self.sdf(pose.apply_inverse(x))
         return phi, g @ pose.R.T
 
@@ -108,10 +112,6 @@ class Sphere(Collider):
     @property
     def kernel_shape(self):
         return kernels.SPHERE, np.array([float(self.r), 0.0, 0.0])
-
-    def sdf_world(self, pose, x):
-        k = kernels.get()
-        return super().sdf_world(pose, x) if k is None else _kernel_sdf(self, k, pose, x)
 
     def to_trimesh(self):
         return trimesh.creation.icosphere(subdivisions=3, radius=self.r)
@@ -183,10 +183,6 @@ class Box(Collider):
     def kernel_shape(self):
         return kernels.BOX, self.half_extents
 
-    def sdf_world(self, pose, x):
-        k = kernels.get()
-        return super().sdf_world(pose, x) if k is None else _kernel_sdf(self, k, pose, x)
-
     def to_trimesh(self):
         return trimesh.creation.box(extents=2 * self.half_extents)
 
@@ -225,10 +221,6 @@ class Capsule(Collider):
     @property
     def kernel_shape(self):
         return kernels.CAPSULE, np.array([float(self.r), float(self.half_length), 0.0])
-
-    def sdf_world(self, pose, x):
-        k = kernels.get()
-        return super().sdf_world(pose, x) if k is None else _kernel_sdf(self, k, pose, x)
 
     def to_trimesh(self):
         return trimesh.creation.capsule(height=2 * self.half_length, radius=self.r, count=[24, 24])

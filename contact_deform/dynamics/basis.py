@@ -54,13 +54,6 @@ class PointBasis:
         """``take(idx, trim).cols`` without gathering the values."""
         return self.cols[idx, :self._width(idx)] if trim else self.cols[idx]
 
-    def vals_c(self) -> np.ndarray:
-        """vals as a C-contiguous float64 array (for the compiled kernels; cached)."""
-        v = getattr(self, "_vals_c", None)
-        if v is None or v[0] is not self.vals:
-            v = self._vals_c = (self.vals, np.ascontiguousarray(self.vals, np.float64))
-        return v[1]
-
     def apply(self, q: np.ndarray) -> np.ndarray:
         """(p, block) x = B q + o."""
         qe = np.append(q, 0.0)

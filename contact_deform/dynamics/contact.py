@@ -144,16 +144,12 @@ class RadialField:
 
 
 @lru_cache(maxsize=4096)
-def _strided_cached(n: int, k: int) -> np.ndarray:
+def _strided(n: int, k: int) -> np.ndarray:
+    """(k,) evenly strided positions into n rows, np.linspace(0, n - 1, k) truncated (the
+    inexact Newton matrix's rows), cached (read-only): the same few counts recur."""
     a = np.linspace(0, n - 1, k).astype(np.int64)
     a.flags.writeable = False
     return a
-
-
-def _strided(n: int, k: int) -> np.ndarray:
-    """(k,) evenly strided positions into n rows, np.linspace(0, n - 1, k) truncated (the
-    inexact Newton matrix's rows), cached: the same few counts recur every substep."""
-    return _strided_cached(int(n), int(k))
 
 
 def _rows(W, idx):
@@ -422,8 +418,7 @@ class SurfaceContact:
         # the near rows' dofs: their union U and each entry's position in U (padding -> |U|)
         d = point_basis.n_dof
         kn = kernels.get()
-        cols = point_basis.cols_of(self._basis_rows, trim=True) if kn is not None else \
-            self.basis.cols
+        cols = point_basis.cols_of(self._basis_rows, trim=True)
         used = np.zeros(d + 1, bool)
         used[cols.ravel()] = True
         U = np.flatnonzero(used[:d])
@@ -447,7 +442,7 @@ class SurfaceContact:
             if kn is not None:
                 # the compiled kernels apply A = J0 B row by row from its factors, the basis
                 # rows read in place (no (p, 3, |U| + 1) array; without fields J0 = I)
-                Amap = (kernels.f64(self.J0n), point_basis.vals_c(),
+                Amap = (kernels.f64(self.J0n), kernels.f64(point_basis.vals),
                         kernels.i64(self._basis_rows), kernels.i64(self._loc))
                 self._kn = kn  # the map's kernels, whatever the switch says later
             else:  # scattered into (p, 3, |U| + 1): the last column takes the padding (zeros)
