@@ -258,3 +258,81 @@ def elastic_energy_gradient(indptr, indices, data, f0, q, wvol, mu, lm, grad, g)
                 for k in range(indptr[r], indptr[r + 1]):
                     g[indices[k]] += data[k] * wp
     return E
+
+
+@_jit
+def field_frame(xn, t, R, reach, width, zc, dist, s, ds):
+    """The tet-node field's inputs (contact._node_values): zc (m, 3) = (xn - t) R, dist (m,)
+    = |zc|, and the taper s, ds/dphi of dist (contact.taper); returns how many have s > 0."""
+    live = 0
+    for i in range(xn.shape[0]):
+        a0, a1, a2 = xn[i, 0] - t[0], xn[i, 1] - t[1], xn[i, 2] - t[2]
+        z0 = a0 * R[0, 0] + a1 * R[1, 0] + a2 * R[2, 0]
+        z1 = a0 * R[0, 1] + a1 * R[1, 1] + a2 * R[2, 1]
+        z2 = a0 * R[0, 2] + a1 * R[1, 2] + a2 * R[2, 2]
+        zc[i, 0], zc[i, 1], zc[i, 2] = z0, z1, z2
+        d = np.sqrt(z0 * z0 + z1 * z1 + z2 * z2)
+        dist[i] = d
+        u = min(max((reach - d) / width, 0.0), 1.0)
+        s[i] = u * u * (3.0 - 2.0 * u)
+        ds[i] = -(6.0 * u * (1.0 - u)) / width
+        if s[i] > 0.0:
+            live += 1
+    return live
+
+
+@_jit
+def field_world(r, drdz, zc, dist, s, ds, gain, R, limit, nodes, Un):
+    """The field's world displacement at its nodes (contact._clamp_field, then _world_field):
+    |r| clamped to ``limit`` (with the clamp's Jacobian on drdz), u = g s R r into Un[nodes,
+    :3] and, when drdz has rows, du/dx = g (s R drdz R^T + s' (R r) n^T), n = R zc / |zc|,
+    into Un[nodes, 3:12] (row-major). r, drdz are read, not changed. Returns max |u|^2."""
+    grad = drdz.shape[0] > 0
+    lim2 = limit * limit
+    best = 0.0
+    D = np.empty((3, 3))
+    for i in range(r.shape[0]):
+        # float64 arithmetic on float32 outputs, as the numpy path's cast
+        r0, r1, r2 = np.float64(r[i, 0]), np.float64(r[i, 1]), np.float64(r[i, 2])
+        if grad:
+            for a in range(3):
+                for b in range(3):
+                    D[a, b] = drdz[i, a, b]
+        rn2 = r0 * r0 + r1 * r1 + r2 * r2
+        if rn2 > lim2:
+            rn = np.sqrt(rn2)
+            sc = limit / rn
+            if grad:  # sc (I - rh rh^T) D
+                h0, h1, h2 = r0 / rn, r1 / rn, r2 / rn
+                for b in range(3):
+                    c = h0 * D[0, b] + h1 * D[1, b] + h2 * D[2, b]
+                    D[0, b] = sc * (D[0, b] - h0 * c)
+                    D[1, b] = sc * (D[1, b] - h1 * c)
+                    D[2, b] = sc * (D[2, b] - h2 * c)
+            r0, r1, r2 = r0 * sc, r1 * sc, r2 * sc
+        w0 = R[0, 0] * r0 + R[0, 1] * r1 + R[0, 2] * r2
+        w1 = R[1, 0] * r0 + R[1, 1] * r1 + R[1, 2] * r2
+        w2 = R[2, 0] * r0 + R[2, 1] * r1 + R[2, 2] * r2
+        si, dsi = gain * s[i], gain * ds[i]
+        j = nodes[i]
+        u0, u1, u2 = si * w0, si * w1, si * w2
+        Un[j, 0], Un[j, 1], Un[j, 2] = u0, u1, u2
+        d2 = u0 * u0 + u1 * u1 + u2 * u2
+        if d2 > best:
+            best = d2
+        if grad:
+            inv = 1.0 / max(dist[i], _EPS)
+            n0 = (R[0, 0] * zc[i, 0] + R[0, 1] * zc[i, 1] + R[0, 2] * zc[i, 2]) * inv
+            n1 = (R[1, 0] * zc[i, 0] + R[1, 1] * zc[i, 1] + R[1, 2] * zc[i, 2]) * inv
+            n2 = (R[2, 0] * zc[i, 0] + R[2, 1] * zc[i, 1] + R[2, 2] * zc[i, 2]) * inv
+            for a in range(3):
+                # (R D)_a. then (R D R^T)_ab
+                e0 = R[a, 0] * D[0, 0] + R[a, 1] * D[1, 0] + R[a, 2] * D[2, 0]
+                e1 = R[a, 0] * D[0, 1] + R[a, 1] * D[1, 1] + R[a, 2] * D[2, 1]
+                e2 = R[a, 0] * D[0, 2] + R[a, 1] * D[1, 2] + R[a, 2] * D[2, 2]
+                wa = w0 if a == 0 else (w1 if a == 1 else w2)
+                for b in range(3):
+                    jr = e0 * R[b, 0] + e1 * R[b, 1] + e2 * R[b, 2]
+                    nb_ = n0 if b == 0 else (n1 if b == 1 else n2)
+                    Un[j, 3 + 3 * a + b] = si * jr + dsi * wa * nb_
+    return best

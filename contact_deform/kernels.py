@@ -103,6 +103,12 @@ def _compile_all(k) -> None:
     k.rows_gradient(*amap, rows, x, np.empty(3))
     k.rows_project(*amap, rows, x, np.empty((2, 2)))
     k.sq_dist(x, t, phi)
+    zc, d2, s2 = np.empty((2, 3)), np.empty(2), np.empty(2)
+    k.field_frame(x, t, R, 0.1, 0.01, zc, phi, d2, s2)
+    nodes, U12 = np.arange(2, dtype=np.int64), np.zeros((3, 12))
+    for r in (x, x.astype(np.float32)):  # the runtime's outputs: float32 (default) or float64
+        for dr in (np.zeros((2, 3, 3), r.dtype), np.zeros((0, 3, 3), r.dtype)):
+            k.field_world(r, dr, zc, phi, d2, s2, 1.0, R, 0.1, nodes, U12)
     k.elastic_energy_gradient(np.zeros(19, np.int64), np.zeros(0, np.int64), np.zeros(0),
                               np.zeros(18), np.zeros(3), np.ones(2), 1.0, 1.0, True, np.empty(3))
 

@@ -315,3 +315,38 @@ def test_non_finite_inputs_are_rejected_and_state_kept():
         sim.set_collider_pose("nope", good)
     r = sim.step()
     assert r.ok and r.contacts["ball"].active and np.all(np.isfinite(r.vertices))
+
+
+def test_tet_node_fields_run_only_on_the_nodes_the_render_surface_uses(tmp_path):
+    """The small duck's render surface is embedded in 376 of its 423 tet nodes: the field
+    runs on those within reach only, and the surface is the same (to float32 rounding of
+    the network) as with the field on every node in reach, in lock-step along the driver's
+    press."""
+    from contact_deform import bench
+    from contact_deform.dynamics.fields import load_fields
+    from contact_deform.ros.driver import collider_pose
+    from contact_deform.scenes import build_scene
+
+    sc = build_scene("duck", "small")
+    paths = {"sphere": bench.untrained_checkpoint(sc, "sphere", tmp_path / "s.pt", seed=1)}
+    conf = SimConfig.load(scene="duck").replace(cubature_elements=60)
+    sims = [Simulator(sc, load_fields(sc, paths), conf) for _ in range(2)]
+    used = sims[0]._emb_nodes
+    assert used.shape == (sc.mesh.n_nodes,) and 0 < used.sum() < sc.mesh.n_nodes
+    rows = sims[0]._emb_idx[sims[0]._emb_w != 0]
+    np.testing.assert_array_equal(np.flatnonzero(used), np.unique(rows))
+    sims[1]._emb_nodes = np.ones_like(used)  # the field on every node in reach
+    worst, fewer = 0.0, 0
+    for i in range(60):
+        res = []
+        for sim in sims:
+            p, q = collider_pose("duck", "sphere", 0.4 + 0.02 * i)
+            sim.set_collider_pose("sphere", Pose.from_quat(p, q))
+            res.append(sim.step())
+        a, b = res
+        assert a.ok and b.ok
+        assert a.field_points <= b.field_points
+        fewer += a.field_points < b.field_points
+        worst = max(worst, float(np.abs(a.vertices - b.vertices).max()))
+    assert fewer >= 10
+    assert worst < 1e-8, worst

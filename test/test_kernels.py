@@ -108,6 +108,52 @@ def test_embedding_kernels_match_the_sparse_product():
 
 
 @needs_kernels
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_field_kernels_match_the_numpy_taper_clamp_and_world_frame(dtype):
+    """field_frame against (x - t) R, |z| and contact.taper (points inside, in and beyond the
+    taper); field_world against _clamp_field then _world_field with a fade-in gain != 1,
+    about a third of the outputs beyond the clamp (their Jacobian too), in the runtime's
+    float32 and in float64; r and drdz are left unchanged."""
+    from contact_deform.dynamics.contact import _clamp_field, _world_field, taper
+
+    rng = np.random.default_rng(7)
+    m, n_all, reach, width, limit, gain = 300, 400, 0.05, 0.01, 0.004, 0.7
+    pose = _pose(3)
+    xn = pose.t + rng.uniform(-0.06, 0.06, (m, 3))
+    zc, dist, s, ds = np.empty((m, 3)), np.empty(m), np.empty(m), np.empty(m)
+    live = kn.field_frame(xn, pose.t, pose.R, reach, width, zc, dist, s, ds)
+    zc0 = (xn - pose.t) @ pose.R
+    s0, ds0 = taper(np.linalg.norm(zc0, axis=1), reach, width)
+    np.testing.assert_allclose(zc, zc0, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(dist, np.linalg.norm(zc0, axis=1), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(s, s0, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(ds, ds0, rtol=0, atol=1e-9)
+    assert live == int((s0 > 0).sum()) and 0 < live < m and ((s0 > 0) & (s0 < 1)).sum() > 10
+    r = rng.normal(scale=0.0025, size=(m, 3)).astype(dtype)
+    drdz = rng.normal(size=(m, 3, 3)).astype(dtype)
+    over = np.linalg.norm(r.astype(np.float64), axis=1) > limit
+    assert 0.2 < over.mean() < 0.6
+    nodes = np.sort(rng.choice(n_all, m, replace=False)).astype(np.int64)
+    r_keep, d_keep = r.copy(), drdz.copy()
+    for grad in (False, True):
+        r0 = r.astype(np.float64)
+        d0 = drdz.astype(np.float64) if grad else None
+        _clamp_field(r0, d0, limit)
+        u, J = _world_field(r0, d0, pose.R, gain * s, gain * ds, zc, dist)
+        ref = np.zeros((n_all + 1, 12 if grad else 3))
+        ref[nodes, :3] = u
+        if grad:
+            ref[nodes, 3:] = J.reshape(m, 9)
+        Un = np.zeros_like(ref)
+        best = kn.field_world(r, drdz if grad else np.zeros((0, 3, 3), dtype), zc, dist, s, ds,
+                              gain, pose.R, limit, nodes, Un)
+        np.testing.assert_allclose(Un, ref, rtol=0, atol=1e-12 * max(1.0, np.abs(ref).max()))
+        assert best == pytest.approx(float((u * u).sum(axis=1).max()), rel=1e-12)
+        np.testing.assert_array_equal(r, r_keep)
+        np.testing.assert_array_equal(drdz, d_keep)
+
+
+@needs_kernels
 def test_affine_map_kernels_match_the_dense_map():
     """The near rows' affine map x = x0 + A dq, A = J0 B on the rows' dofs U, applied by the
     kernels from its factors (J0, the basis rows in place, their positions in U) against the

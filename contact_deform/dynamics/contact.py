@@ -257,6 +257,7 @@ def _node_values(st: ColliderStage, nodes, xn, Wn, grad: bool, taper_width: floa
     zero = (np.zeros((n_all + 1, 12 if grad else 3)), 0)
     if len(nodes) == 0:
         return zero
+    kn = kernels.get()
     if grad and p1 is not None and p1[-1] is getattr(fld, "_cache", None):
         # the rows' nodes were all in the first pass (a superset): reuse its forward
         # pass, dr/dz from its cached activations (the runtime's ``drdz_at``)
@@ -265,23 +266,44 @@ def _node_values(st: ColliderStage, nodes, xn, Wn, grad: bool, taper_width: floa
         at = at[(at < len(n1)) & (n1[np.minimum(at, len(n1) - 1)] == nodes)]
         if len(at) == 0:
             return zero
-        nodes, zc, dist, s, ds, r = n1[at], zc1[at], dist1[at], s1[at], ds1[at], r1[at].copy()
-        drdz = np.asarray(fld.drdz_at(at), np.float64)
+        nodes, zc, dist, s, ds, r = n1[at], zc1[at], dist1[at], s1[at], ds1[at], r1[at]
+        drdz = fld.drdz_at(at)
     else:
-        zc = (xn - t) @ R  # (m, 3) collider frame
-        dist = np.sqrt(np.einsum("ij,ij->i", zc, zc))
-        s, ds = taper(dist, st.reach, taper_width)
-        live = np.flatnonzero(s > 0)
-        if len(live) == 0:
+        if kn is not None:  # the frame, |z| and the taper in one pass
+            R64, m = kernels.f64(R), len(xn)
+            zc, dist, s, ds = np.empty((m, 3)), np.empty(m), np.empty(m), np.empty(m)
+            n_live = kn.field_frame(kernels.f64(xn), kernels.f64(t), R64, float(st.reach),
+                                    float(taper_width), zc, dist, s, ds)
+            live = np.flatnonzero(s > 0) if n_live < m else None
+        else:
+            zc = (xn - t) @ R  # (m, 3) collider frame
+            dist = np.sqrt(np.einsum("ij,ij->i", zc, zc))
+            s, ds = taper(dist, st.reach, taper_width)
+            live = np.flatnonzero(s > 0)
+            n_live = len(live)
+        if n_live == 0:
             return zero
-        if len(live) < len(nodes):
+        if n_live < len(nodes):
             zc, dist, s, ds, nodes, Wn = zc[live], dist[live], s[live], ds[live], \
                 nodes[live], _rows(Wn, live)
         r, drdz = fld.evaluate(zc, Wn, grad=grad)
-        r = np.asarray(r, np.float64)
-        drdz = np.asarray(drdz, np.float64) if grad else None
+        if kn is None:
+            r = np.asarray(r, np.float64)
+            drdz = np.asarray(drdz, np.float64) if grad else None
         if keep and not grad and callable(getattr(fld, "drdz_at", None)):
-            st.pass1 = (nodes, zc, dist, s, ds, r.copy(), getattr(fld, "_cache", None))
+            st.pass1 = (nodes, zc, dist, s, ds, np.array(r, np.float64),
+                        getattr(fld, "_cache", None))
+    if kn is not None and r.dtype in (np.float32, np.float64):
+        # the clamp, the world frame, the taper and the scatter into Un in one pass (r and
+        # drdz are read, not changed)
+        Un = np.zeros((n_all + 1, 12 if grad else 3))
+        r = np.ascontiguousarray(r)
+        dr = np.ascontiguousarray(drdz, r.dtype) if grad else np.zeros((0, 3, 3), r.dtype)
+        kn.field_world(r, dr, kernels.f64(zc), dist, s, ds, float(st.gain), kernels.f64(R),
+                       float(st.limit), kernels.i64(nodes), Un)
+        return Un, len(nodes)
+    r = np.array(r, np.float64)  # (a copy: the clamp below is in place)
+    drdz = np.array(drdz, np.float64) if grad else None
     _clamp_field(r, drdz, st.limit)
     if st.gain != 1.0:  # the fade-in (constant within the substep)
         s, ds = st.gain * s, st.gain * ds

@@ -131,6 +131,12 @@ class Simulator:
         # the same embedding padded per render point: (k, L) node indices (padding: n, the
         # zero row of the node arrays) and (k, L) weights (padding: 0)
         self._emb_idx, self._emb_w = _padded_rows(self._embed)
+        # (n,) the tet nodes some render point is embedded in: a tet-node field's displacement
+        # reaches the output and the contact rows only through these (the rest of the
+        # interior needs no evaluation: 7% of the hand's nodes, 32% of the duck's)
+        self._emb_nodes = np.zeros(scene.mesh.n_nodes + 1, bool)
+        self._emb_nodes[self._emb_idx[self._emb_w != 0]] = True
+        self._emb_nodes = self._emb_nodes[:-1]
         self._B_nodes = sp.csr_matrix(B)  # (3n, d)
         self._o_nodes = np.asarray(sub.offset, float)  # (3n,)
         self.o_surf = Ek @ sub.offset  # (3k,)
@@ -521,7 +527,8 @@ class Simulator:
             if fld is not None:
                 st.gain = gain
                 dn = nodes[:-1] - pose.t
-                idx = np.flatnonzero(np.einsum("ij,ij->i", dn, dn) < reach * reach)
+                idx = np.flatnonzero((np.einsum("ij,ij->i", dn, dn) < reach * reach)
+                                     & self._emb_nodes)
                 st.nodes, st.xn, st.n_nodes = idx, nodes[idx], n
                 st.Wn = self._node_weights(fld, idx)
                 node_first_pass(st, cfg.taper_width)
