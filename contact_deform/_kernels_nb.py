@@ -336,3 +336,36 @@ def field_world(r, drdz, zc, dist, s, ds, gain, R, limit, nodes, Un):
                     nb_ = n0 if b == 0 else (n1 if b == 1 else n2)
                     Un[j, 3 + 3 * a + b] = si * jr + dsi * wa * nb_
     return best
+
+
+@_jit
+def lbs_nodes(Wi, Wv, X, q, offsets, kinds, centres, out):
+    """out (n, 3) = x(X_i) = sum_h w_h(X_i) (A_h (X_i - c_h) + t_h), the LinearSubspace's
+    LBS form (= B q + o, subspace.base), from its padded weight rows (Wi (n, L) handle
+    indices, padding = H; Wv (n, L)), the rest points X (n, 3) and the state q: a point
+    handle's 3 dofs are t_h (A_h = I), a frame handle's 12 are A_h (row-major) then t_h."""
+    H = kinds.shape[0]
+    M = np.zeros((H + 1, 3, 4))  # [A_h | t_h - A_h c_h]; row H: the padding (zero)
+    for h in range(H):
+        o = offsets[h]
+        if kinds[h] == 0:  # POINT
+            for a in range(3):
+                M[h, a, a] = 1.0
+                M[h, a, 3] = q[o + a] - centres[h, a]
+        else:
+            for a in range(3):
+                for b in range(3):
+                    M[h, a, b] = q[o + 3 * a + b]
+            for a in range(3):
+                M[h, a, 3] = q[o + 9 + a] - (M[h, a, 0] * centres[h, 0] + M[h, a, 1] *
+                                             centres[h, 1] + M[h, a, 2] * centres[h, 2])
+    for i in range(X.shape[0]):
+        x0, x1, x2 = X[i, 0], X[i, 1], X[i, 2]
+        s0, s1, s2 = 0.0, 0.0, 0.0
+        for l in range(Wi.shape[1]):
+            h = Wi[i, l]
+            w = Wv[i, l]
+            s0 += w * (M[h, 0, 0] * x0 + M[h, 0, 1] * x1 + M[h, 0, 2] * x2 + M[h, 0, 3])
+            s1 += w * (M[h, 1, 0] * x0 + M[h, 1, 1] * x1 + M[h, 1, 2] * x2 + M[h, 1, 3])
+            s2 += w * (M[h, 2, 0] * x0 + M[h, 2, 1] * x1 + M[h, 2, 2] * x2 + M[h, 2, 3])
+        out[i, 0], out[i, 1], out[i, 2] = s0, s1, s2

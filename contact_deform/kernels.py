@@ -103,6 +103,8 @@ def _compile_all(k) -> None:
     k.rows_gradient(*amap, rows, x, np.empty(3))
     k.rows_project(*amap, rows, x, np.empty((2, 2)))
     k.sq_dist(x, t, phi)
+    k.lbs_nodes(Ei, Ew, x, np.zeros(15), np.array([0, 3, 15], np.int64),
+                np.array([0, 1], np.int8), x, np.empty((2, 3)))
     zc, d2, s2 = np.empty((2, 3)), np.empty(2), np.empty(2)
     k.field_frame(x, t, R, 0.1, 0.01, zc, phi, d2, s2)
     nodes, U12 = np.arange(2, dtype=np.int64), np.zeros((3, 12))

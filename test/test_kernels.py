@@ -154,6 +154,32 @@ def test_field_kernels_match_the_numpy_taper_clamp_and_world_frame(dtype):
 
 
 @needs_kernels
+@pytest.mark.parametrize("scene_name", ["hand", "duck"])
+def test_lbs_node_kernel_matches_the_sparse_basis(scene_name):
+    """lbs_nodes (the LBS form) against B q + o at a random state: frame handles (the
+    hand's bones) and point handles (the duck's); the Simulator's nodes through it."""
+    from contact_deform.dynamics.simulator import SimConfig, Simulator
+    from contact_deform.scenes import build_scene
+    from contact_deform.dynamics.simulator import _padded_rows
+
+    sc = build_scene(scene_name, "small")
+    sub = sc.subspace
+    rng = np.random.default_rng(11)
+    q = sub.rest_state() + rng.normal(scale=0.01, size=sub.n_dof)
+    ref = (sub.basis @ q + sub.offset).reshape(-1, 3)
+    Wi, Wv = _padded_rows(sub.weights)
+    out = np.full_like(ref, np.nan)
+    kn.lbs_nodes(Wi, Wv, sub.rest, q, sub.offsets, sub.kinds.astype(np.int8), sub.centres, out)
+    np.testing.assert_allclose(out, ref, rtol=0, atol=1e-14)
+    sim = Simulator(sc, None, SimConfig.load(scene=scene_name).replace(cubature_elements=30))
+    with kernels.using(False):
+        a = sim._nodes_at(q).copy()
+    sim._nodes_q = None
+    np.testing.assert_allclose(sim._nodes_at(q), a, rtol=0, atol=1e-14)
+    assert not np.array_equal(a, sim._nodes_at(sub.rest_state()))
+
+
+@needs_kernels
 def test_affine_map_kernels_match_the_dense_map():
     """The near rows' affine map x = x0 + A dq, A = J0 B on the rows' dofs U, applied by the
     kernels from its factors (J0, the basis rows in place, their positions in U) against the

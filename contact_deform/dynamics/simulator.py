@@ -138,6 +138,12 @@ class Simulator:
         self._emb_nodes[self._emb_idx[self._emb_w != 0]] = True
         self._emb_nodes = self._emb_nodes[:-1]
         self._B_nodes = sp.csr_matrix(B)  # (3n, d)
+        # the nodes B q + o in the subspace's LBS form (subspace.base), for the compiled
+        # kernel: (weight rows' handles, their weights, rest X, dof offsets, kinds, centres)
+        Wi, Wv = _padded_rows(sub.weights)
+        self._lbs = (Wi, Wv, kernels.f64(sub.rest), kernels.i64(sub.offsets),
+                     np.ascontiguousarray(sub.kinds, np.int8), kernels.f64(sub.centres)) \
+            if sub.rest.shape == (scene.mesh.n_nodes, 3) else None
         self._o_nodes = np.asarray(sub.offset, float)  # (3n,)
         self.o_surf = Ek @ sub.offset  # (3k,)
         self.W_surf = sp.csr_matrix(scene.render_weights())  # (k, H) Eq. 4 weights
@@ -623,7 +629,11 @@ class Simulator:
         if c is not None and np.array_equal(c[0], q):
             return c[1]
         nodes = np.zeros((self.scene.mesh.n_nodes + 1, 3))
-        nodes[:-1] = (self._B_nodes @ q + self._o_nodes).reshape(-1, 3)
+        kn = kernels.get()
+        if kn is not None and self._lbs is not None:  # the LBS form: ~5x less to read
+            kn.lbs_nodes(*self._lbs[:3], kernels.f64(q), *self._lbs[3:], nodes[:-1])
+        else:
+            nodes[:-1] = (self._B_nodes @ q + self._o_nodes).reshape(-1, 3)
         self._nodes_q = (q.copy(), nodes)
         return nodes
 
