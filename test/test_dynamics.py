@@ -9,7 +9,7 @@ import scipy.sparse as sp
 
 from contact_deform.colliders import Sphere
 from contact_deform.dynamics.contact import (ColliderStage, RadialField, SurfaceContact,
-                                             taper)
+                                             taper, taper_scalar)
 from contact_deform.dynamics.reduced import ReducedElastic
 from contact_deform.dynamics.simulator import SimConfig, Simulator, StepResult
 from contact_deform.fem.elastic import ElasticModel
@@ -51,6 +51,9 @@ def test_taper_is_c1_and_bounded():
     assert s[0] == 1.0 and s[-1] == 0.0 and np.all((s >= 0) & (s <= 1))
     num = np.gradient(s, d)
     assert np.max(np.abs(num - ds)) < 2e-2 * np.max(np.abs(ds))
+    # the scalar form (the fade-in gain) is the same function, also at +-inf
+    assert max(abs(taper_scalar(float(x), 0.03, 0.01) - y) for x, y in zip(d, s)) < 1e-15
+    assert taper_scalar(np.inf, 0.03, 0.01) == 0.0 and taper_scalar(-np.inf, 0.03, 0.01) == 1.0
 
 
 def test_reduced_elastic_gradient_hessian_fd_and_rigid_invariance():

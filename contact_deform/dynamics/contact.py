@@ -46,6 +46,16 @@ from ..geometry import Pose
 from .basis import PointBasis  # noqa: F401 - re-exported (simulator, reduced)
 
 
+_I3 = np.arange(3)
+_EYE9 = np.eye(3).ravel()
+
+
+def taper_scalar(phi: float, reach: float, width: float) -> float:
+    """``taper``'s s of one distance (no arrays)."""
+    t = min(max((reach - phi) / width, 0.0), 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
 def taper(phi: np.ndarray, reach: float, width: float) -> tuple[np.ndarray, np.ndarray]:
     """s (k,) in [0, 1] and ds/dphi (k,) of a distance phi (k,): 1 for phi <= reach - width,
     0 for phi >= reach, C1 smoothstep in between."""
@@ -403,7 +413,8 @@ class SurfaceContact:
             self.near = np.flatnonzero(keep)
             # x0 and J0 on the near rows (I elsewhere: those keep the constant u(xs0))
             nr = self.near
-            self.J0n = np.broadcast_to(np.eye(3), (len(nr), 3, 3)).copy()
+            self.J0n = np.zeros((len(nr), 3, 3))
+            self.J0n[:, _I3, _I3] = 1.0
             self.x0n = xs0[nr].copy()
             if any(st.field is not None for st in stages) and len(nr):
                 if self._du_surf is None:
@@ -457,7 +468,8 @@ class SurfaceContact:
             if with_fields:
                 du0 = self.x0n - xs0[nr]
                 a = float(np.sqrt(np.einsum("ij,ij->i", du0, du0).max(initial=0.0)))
-                b = float(np.sqrt(((self.J0n - np.eye(3)) ** 2).sum(axis=(1, 2)).max(initial=0.0)))
+                dJ = self.J0n.reshape(-1, 9) - _EYE9
+                b = float(np.sqrt(np.einsum("ij,ij->i", dJ, dJ).max(initial=0.0)))
             else:  # subspace only: x = x_s
                 a, b = 0.0, 0.0
             w = len(U) + 1

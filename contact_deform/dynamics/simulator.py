@@ -34,7 +34,7 @@ from .. import kernels
 from ..errors import ConfigError
 from ..geometry import Pose
 from .contact import (ColliderStage, ContactInfo, PointBasis, RadialField, SurfaceContact,
-                      _embed_apply, node_first_pass, taper)
+                      _embed_apply, node_first_pass, taper, taper_scalar)
 from .fields import load_fields
 from .reduced import ReducedElastic
 from .results import StepResult, _interp_pose, _vertex_areas, contact_samples
@@ -522,7 +522,7 @@ class Simulator:
                 if len(near):
                     xn = _embed_apply(self._emb_idx[near], self._emb_w[near], nodes)
                     c = float(col.sdf_world(pose, xn)[0].min())
-                gain = float(taper(np.array([c]), fade, fade)[0][0])  # 1 at c <= 0, 0 at fade
+                gain = taper_scalar(c, fade, fade)  # 1 at c <= 0, 0 at fade
                 if gain == 0.0:
                     fld = None  # clear of the object: no field this substep (not evaluated)
             if fld is not None and frames is None:
