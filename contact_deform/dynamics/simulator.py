@@ -178,7 +178,7 @@ class Simulator:
         self._sweep = {}  # collider -> its motion since the last substep (_advance)
         self._nodes_q = None  # (q, (n + 1, 3) nodes): the last state's nodes (_nodes_at)
         self._all_free = bool(self.free.all())
-        self._Mh = (None, None)  # (h, M/h^2 + D/h)
+        self._Mh = (None, None, None)  # (h, M/h^2 + D/h, M/h^2 + D/h + K_spring)
         self._H_base = (None, None, None)  # (h, H_el, M/h^2 + D/h + K_spring + H_el)
         self._He = None  # (d, d) lagged elastic Hessian
         self._schur = None  # (base Hessian, contact dofs, its block factors): _newton_step
@@ -686,18 +686,20 @@ class Simulator:
         if contact is not None:
             contact.q0 = q.copy()  # the state of its xs0 (the composed linear map)
         cref = [contact]
-        if self._Mh[0] != h:
-            self._Mh = (h, self.M / (h * h) + self.D / h)
-        Mh = self._Mh[1]
-        springs = bool(self.K_spring.any())
+        if self._Mh[0] != h:  # (h, M/h^2 + D/h, + K_spring: the quadratic terms' Hessian)
+            Mh = self.M / (h * h) + self.D / h
+            self._Mh = (h, Mh, Mh + self.K_spring)
+        Mh, A_in = self._Mh[1], self._Mh[2]
+        # backward Euler's quadratic terms about the prediction, d = q - q_pred:
+        #   E_q = |q - q_pred|_M^2 / 2h^2 + |q - q_n|_D^2 / 2h + |q - q_t|_K^2 / 2 - f_g q
+        #       = d^T A_in d / 2 + l^T d + const (const dropped: only differences within
+        #         the substep are used), one GEMV per evaluation instead of three
+        l_in = self.D @ (q_pred - q_n) / h + self.K_spring @ (q_pred - q_t) - self.f_g
 
         def total(q, grad):
             dq = q - q_pred
-            dn = q - q_n
-            ds = q - q_t
-            Mdq, Ddn = self.M @ dq, self.D @ dn  # reused by the gradient
-            Kds = self.K_spring @ ds if springs else np.zeros_like(ds)
-            E = (0.5 / (h * h)) * dq @ Mdq + (0.5 / h) * dn @ Ddn - self.f_g @ q + 0.5 * ds @ Kds
+            Ad = A_in @ dq  # reused by the gradient
+            E = dq @ (0.5 * Ad + l_in)
             if grad:
                 if refresh[0]:  # modified Newton: the elastic Hessian is lagged (see SimConfig)
                     Ee, ge, self._He = self.elastic.energy_gradient_hessian(q)
@@ -705,10 +707,10 @@ class Simulator:
                     refresh[0] = False
                 else:
                     Ee, ge = self.elastic.energy_gradient(q)
-                g = Mdq / (h * h) + Ddn / h - self.f_g + Kds + ge
+                g = Ad + l_in + ge
                 hb = self._H_base  # (M/h^2 + D/h + K_spring) + H_el, while both hold
                 if hb[0] != h or hb[1] is not self._He:  # holds H_el itself: no id reuse
-                    hb = self._H_base = (h, self._He, Mh + self.K_spring + self._He)
+                    hb = self._H_base = (h, self._He, A_in + self._He)
                 H = None  # the Hessian is hb[2] + the contact's on its dofs (see _newton_step)
             else:
                 Ee = self.elastic.energy(q)
