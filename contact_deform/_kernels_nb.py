@@ -369,3 +369,11 @@ def lbs_nodes(Wi, Wv, X, q, offsets, kinds, centres, out):
             s1 += w * (M[h, 1, 0] * x0 + M[h, 1, 1] * x1 + M[h, 1, 2] * x2 + M[h, 1, 3])
             s2 += w * (M[h, 2, 0] * x0 + M[h, 2, 1] * x1 + M[h, 2, 2] * x2 + M[h, 2, 3])
         out[i, 0], out[i, 1], out[i, 2] = s0, s1, s2
+
+
+@_jit
+def embed_rows(Ei, Ew, rows, U, out):
+    """out (p, 3) = sum_l Ew[r, l] U[Ei[r, l]] for r = rows[i] (``embed`` on a row subset,
+    without gathering the rows first)."""
+    for i in range(rows.shape[0]):
+        out[i, 0], out[i, 1], out[i, 2] = _embed3(Ei, Ew, rows[i], U)

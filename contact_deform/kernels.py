@@ -99,6 +99,7 @@ def _compile_all(k) -> None:
     k.affine_points(*amap, x, np.zeros(3), np.empty((2, 3)))
     k.embed(Ei, Ew, x, np.empty((2, 3)))
     k.max_embed_distance(Ei, Ew, rows, x, x)
+    k.embed_rows(Ei, Ew, rows, x, np.empty((2, 3)))
     k.embed_output(Ei, Ew, x, x, np.empty((2, 3)), np.empty(2))
     k.rows_gradient(*amap, rows, x, np.empty(3))
     k.rows_project(*amap, rows, x, np.empty((2, 2)))

@@ -102,6 +102,11 @@ def test_embedding_kernels_match_the_sparse_product():
     d = np.linalg.norm(ref[rows, :3] - ref_x, axis=1).max()
     assert kn.max_embed_distance(Ei, Ew, rows, np.ascontiguousarray(U[:, :3]), ref_x) == \
         pytest.approx(d, rel=1e-13)
+    # the product on a row subset, rows read in place (a row may repeat)
+    sub = np.append(rows[::-1], rows[0]).astype(np.int64)
+    xr = np.full((len(sub), 3), np.nan)
+    kn.embed_rows(Ei, Ew, sub, np.ascontiguousarray(U[:, :3]), xr)
+    np.testing.assert_allclose(xr, ref[sub, :3], rtol=1e-14, atol=1e-14)
     v2 = np.empty(k)
     kn.sq_dist(ref[:, :3].copy(), ref_x[0], v2)
     np.testing.assert_allclose(v2, ((ref[:, :3] - ref_x[0]) ** 2).sum(1), rtol=1e-13)

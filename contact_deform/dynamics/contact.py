@@ -372,6 +372,7 @@ class SurfaceContact:
         self.xs0 = xs0
         self._x0 = None  # (|A|, 3) x at xs0 (the ``x0`` property; computed when asked)
         self._du_surf = None  # (|A|, 3) the render-point fields' part of u(xs0), if any
+        self._Usum = None  # [(n + 1, 3) or None]: ``_node_u``, once computed
         if linearised:
             # first pass, no Jacobian: u(xs0). A field on the tet nodes is evaluated at its
             # live nodes only (st.Un) and carried to a render row when that row is needed;
@@ -510,11 +511,18 @@ class SurfaceContact:
         n = len(self.active) if rows is None else len(rows)
         du = np.zeros((n, 3)) if self._du_surf is None else \
             (self._du_surf.copy() if rows is None else self._du_surf[rows])
-        for st in self.stages:  # a tet-node field's cand (and E) is every row of A
-            if st.field is None or st.nodes is None or st.umax == 0.0:
-                continue
-            Ei, Ew = st.E if rows is None else (st.E[0][rows], st.E[1][rows])
-            du += _embed_apply(Ei, Ew, st.Un)
+        Un = self._node_u()  # the tet-node fields' sum (each one's cand and E: all of A)
+        if Un is None:
+            return du
+        Ei, Ew = next(st.E for st in self.stages if st.field is not None and
+                      st.nodes is not None)
+        kn = kernels.get()
+        if kn is not None and rows is not None and Ei.dtype == np.int64:
+            out = np.empty((n, 3))
+            kn.embed_rows(Ei, kernels.f64(Ew), kernels.i64(rows), Un, out)
+            du += out
+        else:
+            du += _embed_apply(Ei, Ew, Un) if rows is None else _embed_apply(Ei[rows], Ew[rows], Un)
         return du
 
     # ---- the displaced points ----------------------------------------------------------
@@ -631,10 +639,15 @@ class SurfaceContact:
         return float(np.sqrt(np.einsum("ij,ij->i", d, d).max()))
 
     def _node_u(self) -> np.ndarray | None:
-        """(n + 1, 3) the sum of the tet-node fields' first-pass displacements, or None."""
-        Un = [st.Un for st in self.stages if st.field is not None and st.nodes is not None
-              and st.umax > 0.0]
-        return None if not Un else (Un[0] if len(Un) == 1 else sum(Un))
+        """(n + 1, 3) the sum of the tet-node fields' first-pass displacements, or None
+        (summed once: the first passes do not change within the substep)."""
+        c = self._Usum
+        if c is None:
+            Un = [st.Un for st in self.stages if st.field is not None and st.nodes is not None
+                  and st.umax > 0.0]
+            c = self._Usum = [None if not Un else
+                              np.ascontiguousarray(Un[0] if len(Un) == 1 else sum(Un))]
+        return c[0]
 
     def u0_render(self) -> np.ndarray:
         """(k, 3) u(xs0) at every render point (``embed_all``: the tet-node fields carried by
