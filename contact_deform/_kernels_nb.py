@@ -200,8 +200,16 @@ def embed_output(Ei, Ew, nodes, Un, x, un2):
     one embedding product, SurfaceContact.output); returns max un2."""
     best = 0.0
     for i in range(Ei.shape[0]):
-        s0, s1, s2 = _embed3(Ei, Ew, i, nodes)
-        u0, u1, u2 = _embed3(Ei, Ew, i, Un)
+        s0, s1, s2, u0, u1, u2 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+        for l in range(Ei.shape[1]):  # one pass over the row for both products
+            j = Ei[i, l]
+            w = Ew[i, l]
+            s0 += w * nodes[j, 0]
+            s1 += w * nodes[j, 1]
+            s2 += w * nodes[j, 2]
+            u0 += w * Un[j, 0]
+            u1 += w * Un[j, 1]
+            u2 += w * Un[j, 2]
         x[i, 0] = s0 + u0
         x[i, 1] = s1 + u1
         x[i, 2] = s2 + u2
