@@ -298,3 +298,37 @@ def test_catch_up_drops_the_fields_only_when_far_behind_until_caught_up(jelly_si
     core.step(T0)
     core.step(T0 + 20 * DT)  # far behind, but level 2 is off
     assert jelly_sim.config.use_fields and "catch_up_fieldless_steps" not in core.counters
+
+
+def test_a_step_awaits_only_colliders_streaming_at_the_sim_rate(jelly_sim):
+    """NodeCore.awaiting (NodeConfig.input_gather): after one collider's fresh pose, the step
+    waits for another that streams at the simulation rate; not for one that streams slower,
+    has stopped, or has sent its pose already; a step takes every fresh pose."""
+    core, _ = make_core(jelly_sim)
+    t = T0
+    assert not core.awaiting(t)  # nothing fresh, nothing known
+    # both stream at 90 Hz (the sphere's pose first, the star's 0.1 ms after it)
+    for k in range(4):
+        t = T0 + k * DT
+        assert core.on_pose("sphere", pose(t), t)
+        # the star streams at the sim rate: waited for once its rate is known (two poses)
+        assert core.awaiting(t + 50_000) == (k >= 2)
+        assert core.on_pose("star", pose(t), t + 100_000)
+        assert not core.awaiting(t + 100_000)  # every streaming collider is fresh
+        core.step(t + 200_000)
+        assert not core.awaiting(t + 200_000)  # the step took both
+    assert core.colliders["star"].period == pytest.approx(DT, rel=1e-6)
+    # the star stops: once its last pose is older than 1.5 of its periods, no waiting
+    t = T0 + 4 * DT
+    core.on_pose("sphere", pose(t), t)
+    assert core.awaiting(t)
+    late = T0 + 3 * DT + 100_000 + int(1.6 * DT)
+    assert not core.awaiting(late)
+    core.step(late)
+    # a collider streaming at a third of the sim rate is never waited for
+    core2, _ = make_core(jelly_sim)
+    for k in range(4):
+        core2.on_pose("star", pose(T0 + 3 * k * DT), T0 + 3 * k * DT)
+    core2.on_pose("sphere", pose(T0 + 9 * DT + 1000), T0 + 9 * DT + 1000)
+    assert core2.colliders["star"].period == pytest.approx(3 * DT, rel=1e-6)
+    assert not core2.awaiting(T0 + 9 * DT + 2000)

@@ -51,6 +51,8 @@ class _ColliderInput:
     last_stamp: int | None = None  # [ns]
     last_rx: int | None = None     # [ns] clock at receipt
     stale: bool = False
+    fresh: bool = False            # a pose arrived since the last step took one
+    period: float | None = None    # [ns] running mean of the time between poses
 
 
 @dataclass
@@ -183,9 +185,27 @@ class NodeCore:
                       f"approaching at {self.cfg.max_collider_speed} m/s", now_ns)
         ci.target = target
         ci.last_stamp = p.stamp_ns or ci.last_stamp
+        if ci.last_rx is not None and now_ns > ci.last_rx:  # the input's rate (``awaiting``)
+            gap = float(now_ns - ci.last_rx)
+            ci.period = gap if ci.period is None else 0.8 * ci.period + 0.2 * gap
         ci.last_rx = now_ns
+        ci.fresh = True
         self.count("poses")
         return True
+
+    def awaiting(self, now_ns: int) -> bool:
+        """Whether the next step should wait for another collider's pose: some collider has
+        a fresh pose and another, streaming at about the simulation rate or faster (its
+        running period within 1.5 dt, its last pose within 1.5 periods), has none yet --
+        poses published together arrive apart (NodeConfig.input_gather)."""
+        if not any(ci.fresh for ci in self.colliders.values()):
+            return False
+        for ci in self.colliders.values():
+            if ci.fresh or ci.period is None or ci.last_rx is None:
+                continue
+            if ci.period <= 1.5 * self.dt_ns and now_ns - ci.last_rx <= 1.5 * ci.period:
+                return True
+        return False
 
     def on_joint_state(self, data: bytes, now_ns: int) -> bool:
         """A JointState CDR; True when accepted (unknown names ignored, missing ones held)."""
@@ -216,6 +236,7 @@ class NodeCore:
         max_turn = MAX_ANGULAR_SPEED * dt
         stale_ns = int(self.cfg.stale_timeout * 1e9)
         for name, ci in self.colliders.items():
+            ci.fresh = False  # taken by this step
             if ci.target is None:
                 continue
             stale = stale_ns > 0 and now_ns - ci.last_rx > stale_ns

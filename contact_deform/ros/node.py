@@ -21,6 +21,7 @@ the parameter table and how to open the recordings.
 from __future__ import annotations
 
 import sys
+import time
 
 import rclpy
 from rclpy._rclpy_pybind11 import RCLError
@@ -118,6 +119,7 @@ class ContactDeformNode(Node):
         # the next step up to input_lead dt early, so the mesh follows the input with one
         # step's latency instead of waiting for the next due time.
         self._lead_ns = int(cfg.input_lead * self.core.dt_ns)
+        self._gather_ns = int(cfg.input_gather * 1e9)
         self._max_lag_ns = int(cfg.max_lag * 1e9)
         rate = max(2.0 * cfg.sim_rate, cfg.input_poll_rate)
         self.timer = self.create_timer(1.0 / rate, self._tick)
@@ -225,6 +227,8 @@ class ContactDeformNode(Node):
         if self.recorder is not None:
             core.extra_status.update(self.recorder.status())
         self._take_pending()
+        if lead_ns and self._gather_ns:
+            self._gather()
         for topic, data in core.step(now):
             self._publish(topic, data, now)
         if self.recorder is not None and self.recorder.error and not self._record_error_logged:
@@ -233,6 +237,18 @@ class ContactDeformNode(Node):
                                     "the simulation goes on")
         if self.cfg.max_steps and self.core.stats.steps >= self.cfg.max_steps:
             self.done = True
+
+    def _gather(self) -> None:
+        """Before a step run by a fresh pose: wait up to input_gather for the poses the other
+        streaming colliders publish with it (NodeCore.awaiting), taking them as they come."""
+        t_end = time.monotonic_ns() + self._gather_ns
+        waited = False
+        while self.core.awaiting(self._now()) and time.monotonic_ns() < t_end:
+            waited = True
+            time.sleep(5e-5)
+            self._take_pending()
+        if waited:
+            self.core.count("input_gathers")
 
     def close(self) -> None:
         """Stop the timer, finish the recording (summary, metadata.yaml). Idempotent."""

@@ -33,6 +33,10 @@ class NodeConfig:
     input_poll_rate: float = 360.0      # [Hz] inputs taken by polling at this rate (at least
                                         # 2 x sim_rate), not woken per message; 0 = a callback
                                         # per message (a fresh pose steps at once)
+    input_gather: float = 0.001         # [s] a step run by a fresh pose first waits up to this
+                                        # for the other streaming colliders' poses (published
+                                        # together, they arrive apart; 0 = off): otherwise the
+                                        # later ones wait a whole step
     max_lag: float = 0.25               # [s] further behind the clock: skip ahead (counted)
     catch_up_tolerance: float = 1.0e-4  # [m] more than two steps behind the clock, steps solve
                                         # to this Newton step tolerance until caught up (0 = off)
@@ -67,7 +71,7 @@ class NodeConfig:
         for k in ("mesh_rate", "marker_rate", "contact_marker_rate", "diagnostics_rate",
                   "stale_timeout", "max_future", "max_collider_speed", "quat_tolerance",
                   "log_throttle", "input_lead", "max_lag", "catch_up_tolerance",
-                  "input_poll_rate", "catch_up_fieldless_lag"):
+                  "input_poll_rate", "catch_up_fieldless_lag", "input_gather"):
             v = getattr(self, k)
             if not (math.isfinite(v) and v >= 0):
                 bad.append(f"{k}={v!r} (expected >= 0)")
