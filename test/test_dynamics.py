@@ -353,3 +353,46 @@ def test_tet_node_fields_run_only_on_the_nodes_the_render_surface_uses(tmp_path)
         worst = max(worst, float(np.abs(a.vertices - b.vertices).max()))
     assert fewer >= 10
     assert worst < 1e-8, worst
+
+
+def test_elastic_hessian_refreshed_ahead_between_frames():
+    """Simulator.refresh_ahead (the node's idle-time work): run after every frame, it does
+    the refresh every elastic_hessian_every-th substep is due for, so the steps do none of
+    their own (after the first); the pressed small hand moves as with inline refreshes,
+    within 1 um (both are lagged Hessians of the modified Newton)."""
+    from contact_deform.dynamics import reduced
+    from contact_deform.ros.driver import collider_pose
+
+    sims = [Simulator.from_scene_name("hand", "small", models=None) for _ in range(2)]
+    every = sims[0].config.elastic_hessian_every
+    assert every > 1
+    calls = [0]
+    orig = reduced.ReducedElastic.energy_gradient_hessian
+
+    def counted(self, *a, **kw):
+        calls[0] += 1
+        return orig(self, *a, **kw)
+
+    inline, ahead, worst, pressed = [0, 0], 0, 0.0, 0
+    reduced.ReducedElastic.energy_gradient_hessian = counted
+    try:
+        for i in range(120):
+            res = []
+            for k, sim in enumerate(sims):
+                for c in ("cube", "sphere"):
+                    p, q = collider_pose("hand", c, i * sim.config.dt)
+                    sim.set_collider_pose(c, Pose.from_quat(p, q))
+                n0 = calls[0]
+                res.append(sim.step())
+                inline[k] += calls[0] - n0
+                if k == 1:
+                    ahead += sim.refresh_ahead()
+            assert res[0].ok and res[1].ok
+            pressed += any(ci.active for ci in res[0].contacts.values())
+            worst = max(worst, float(np.abs(res[0].vertices - res[1].vertices).max()))
+    finally:
+        reduced.ReducedElastic.energy_gradient_hessian = orig
+    assert pressed >= 30
+    assert inline[1] == 1  # the first step's (no Hessian yet); every later one ran ahead
+    assert abs(ahead - (inline[0] - 1)) <= 1 and ahead >= 120 // every - 2
+    assert worst < 1e-6, worst

@@ -332,3 +332,25 @@ def test_a_step_awaits_only_colliders_streaming_at_the_sim_rate(jelly_sim):
     core2.on_pose("sphere", pose(T0 + 9 * DT + 1000), T0 + 9 * DT + 1000)
     assert core2.colliders["star"].period == pytest.approx(3 * DT, rel=1e-6)
     assert not core2.awaiting(T0 + 9 * DT + 2000)
+
+
+def test_between_steps_refreshes_the_elastic_hessian_ahead(jelly_sim):
+    """NodeCore.between_steps (called after the outputs are out): the simulator's elastic
+    Hessian refresh runs there (counted), about once per elastic_hessian_every steps of a
+    press, and never raises -- a failing refresh is logged and the step refreshes itself."""
+    core, logs = make_core(jelly_sim)
+    every = jelly_sim.config.elastic_hessian_every
+    for k in range(4 * every + 1):
+        core.on_pose("sphere", pose(T0 + k * DT, p=(0.0, 0.0, 0.09 - 0.001 * k)), T0 + k * DT)
+        core.step(T0 + k * DT)
+        core.between_steps()
+    n = core.counters.get("hessian_refreshes_ahead", 0)
+    assert 3 <= n <= 4
+    real = jelly_sim.refresh_ahead
+    jelly_sim.refresh_ahead = lambda: 1 / 0
+    try:
+        core.between_steps()
+    finally:
+        del jelly_sim.refresh_ahead
+    assert any("ZeroDivisionError" in m for lv, m in logs if lv == "error")
+    assert jelly_sim.refresh_ahead == real

@@ -864,6 +864,21 @@ class Simulator:
         X = _chol_solve(cV, AVU)
         return None, cV, X, Af[np.ix_(U, U)] - AVU.T @ X, V
 
+    def refresh_ahead(self) -> bool:
+        """Run now, between frames, the elastic Hessian refresh that the next step's first
+        substep is due for (modified Newton, SimConfig.elastic_hessian_every), at the current
+        state rather than at that substep's first iterate (both are lagged linearisation
+        points; the line search keeps either safe). A caller with idle time between frames
+        (the node, after publishing) so takes the refresh (2-3 ms on the hand) off the path
+        from a pose to its mesh: the step finds the Hessian fresh. Returns whether it ran."""
+        every = self.config.elastic_hessian_every
+        if self._He is None or every <= 1 or self._n_substeps % every != 0 or \
+                self.point_basis_motion(self._q_He) <= 1e-5:
+            return False
+        _, _, self._He = self.elastic.energy_gradient_hessian(self.q)
+        self._q_He = self.q.copy()
+        return True
+
     # ---- diagnostics ----------------------------------------------------------------------
     def kinetic_energy(self) -> float:
         return float(0.5 * self.v @ self.M @ self.v)

@@ -319,6 +319,21 @@ class NodeCore:
             st.published[t] = st.published.get(t, 0) + 1
         return out
 
+    def between_steps(self) -> None:
+        """Work for the idle time after a step's outputs are out (the node calls it after
+        publishing, the offline processor after writing, so both compute the same states):
+        the simulator's elastic Hessian refresh due at the next step
+        (Simulator.refresh_ahead), which then no longer delays a pose's mesh. Never raises."""
+        ahead = getattr(self.sim, "refresh_ahead", None)
+        if ahead is None:
+            return
+        try:
+            if ahead():
+                self.count("hessian_refreshes_ahead")
+        except Exception as e:  # noqa: BLE001 - the step refreshes itself instead
+            self.warn("refresh_ahead", f"elastic Hessian refresh failed: {type(e).__name__}: {e}",
+                      self.stamp_ns(), "error")
+
     def _catch_up(self, now_ns: int) -> None:
         """A ladder of cheaper steps while the simulation is behind the clock (the last
         state's stamp older than the step it is about to run), so a burst of heavy contact

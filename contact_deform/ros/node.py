@@ -231,6 +231,7 @@ class ContactDeformNode(Node):
             self._gather()
         for topic, data in core.step(now):
             self._publish(topic, data, now)
+        core.between_steps()  # idle-time work, after the outputs are out
         if self.recorder is not None and self.recorder.error and not self._record_error_logged:
             self._record_error_logged = True
             self.get_logger().error(f"recording stopped: {self.recorder.error}; "

@@ -61,6 +61,7 @@ def process(src: str, dst: str, cfg: NodeConfig, sim=None, log=None) -> dict:
                 if topic == cfg.topic("mesh/marker") and not cfg.record_marker:
                     continue
                 out.write(topic, data, t_out)
+            core.between_steps()  # as the node does after publishing (the same states)
             k += 1
         for m in msgs[i:]:  # inputs after the last step: kept, so the output holds every input
             out.write(m.topic, m.data, m.log_time, m.publish_time)
