@@ -246,3 +246,54 @@ def test_inputs_are_polled_or_taken_by_a_callback_per_message(hand_sim, poll_rat
         assert (len(calls) > 0) is (poll_rate == 0)
     finally:
         h.close()
+
+
+def test_the_process_loop_polls_without_the_executor_and_still_serves_it(hand_sim):
+    """ContactDeformNode.spin (main's loop) with polled inputs: the step timer is cancelled
+    and the loop ticks itself -- poses reach the simulation, steps run at the sim rate --
+    while the executor still serves the node (a parameter service call from a peer is
+    answered) once per EXECUTOR_PERIOD; it returns once ``done``."""
+    from rcl_interfaces.srv import GetParameters
+
+    sim = hand_sim
+    sim.reset()
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = ContactDeformNode(NodeConfig(scene="hand", variant="small", models="none",
+                                        colliders=["cube"], input_poll_rate=1000.0),
+                             sim=sim, context=ctx)
+    peer = rclpy.create_node("peer", context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    ex.add_node(peer)
+    th = threading.Thread(target=node.spin, args=(ex,), daemon=True)
+    try:
+        th.start()
+        pub = peer.create_publisher(PoseStamped, "/contact_deform/cube/pose", SENSOR)
+        cli = peer.create_client(GetParameters, "/contact_deform_node/get_parameters")
+        t_end = time.monotonic() + TIMEOUT
+        while (pub.get_subscription_count() == 0 or not cli.service_is_ready()) and \
+                time.monotonic() < t_end:
+            time.sleep(0.01)
+        fut = cli.call_async(GetParameters.Request(names=["sim_rate", "input_poll_rate"]))
+        s0, t0 = node.core.stats.steps, time.monotonic()
+        for k in range(60):
+            pub.publish(_pose_msg(peer, -0.0325 + 0.004 * min(1.0, k / 20)))
+            time.sleep(0.01)
+        while not fut.done() and time.monotonic() < t_end:
+            time.sleep(0.01)
+        rate = (node.core.stats.steps - s0) / (time.monotonic() - t0)
+        assert fut.done()
+        assert [v.double_value for v in fut.result().values] == [90.0, 1000.0]
+        assert node.timer.is_canceled()
+        assert node.core.counters.get("poses", 0) >= 20
+        assert node.core.stats.max_penetration > 1e-3
+        assert 60.0 < rate < 100.0, rate
+    finally:
+        node.done = True
+        th.join(10)
+        assert not th.is_alive()
+        node.close()
+        node.destroy_node()
+        peer.destroy_node()
+        rclpy.shutdown(context=ctx)

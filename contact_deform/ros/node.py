@@ -122,7 +122,8 @@ class ContactDeformNode(Node):
         self._gather_ns = int(cfg.input_gather * 1e9)
         self._max_lag_ns = int(cfg.max_lag * 1e9)
         rate = max(2.0 * cfg.sim_rate, cfg.input_poll_rate)
-        self.timer = self.create_timer(1.0 / rate, self._tick)
+        self._tick_period = 1.0 / rate
+        self.timer = self.create_timer(self._tick_period, self._tick)  # (``spin`` replaces it)
         self.get_logger().info(
             f"scene {cfg.scene}/{cfg.variant}: {self.core.n_vertices} vertices at "
             f"{cfg.sim_rate:g} Hz; colliders {cfg.collider_topics()}"
@@ -251,6 +252,38 @@ class ContactDeformNode(Node):
         if waited:
             self.core.count("input_gathers")
 
+    # the process's loop polls the inputs itself and runs the executor (services, parameter
+    # events, the other callbacks) only this often: one executor wake-up costs ~0.3 ms here
+    # (rclpy rebuilds its wait set), so a 1 kHz timer alone took 60% of a core, idle
+    EXECUTOR_PERIOD = 0.01  # [s]
+
+    def spin(self, executor) -> None:
+        """The process's loop (``main``): with polled inputs (input_poll_rate > 0) it ticks
+        at the poll rate without the executor -- sleep to the next tick, take the inputs, run
+        a due step -- and spins the executor once per EXECUTOR_PERIOD; with callbacks per
+        message, the executor drives everything. Returns when the context shuts down (a
+        signal) or ``done``."""
+        ok = self.context.ok
+        if not self._poll:
+            while ok() and not self.done:
+                executor.spin_once(timeout_sec=0.1)
+            return
+        self.timer.cancel()  # the loop ticks itself
+        period = self._tick_period
+        next_tick = next_exec = time.monotonic()
+        while ok() and not self.done:
+            now = time.monotonic()
+            if now >= next_exec:
+                executor.spin_once(timeout_sec=0.0)
+                next_exec = now + self.EXECUTOR_PERIOD
+            self._tick()
+            next_tick += period
+            delay = next_tick - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            else:  # a step ran past the tick: the next one now, no burst of late ticks
+                next_tick = time.monotonic()
+
     def close(self) -> None:
         """Stop the timer, finish the recording (summary, metadata.yaml). Idempotent."""
         self.done = True
@@ -284,8 +317,7 @@ def main(argv: list[str] | None = None) -> int:
         node = ContactDeformNode()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        while rclpy.ok() and not node.done:
-            executor.spin_once(timeout_sec=0.1)
+        node.spin(executor)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except RCLError:
