@@ -34,7 +34,7 @@ from .. import kernels
 from ..errors import ConfigError
 from ..geometry import Pose
 from .contact import (ColliderStage, ContactInfo, PointBasis, RadialField, SurfaceContact,
-                      _embed_apply, node_first_pass, taper, taper_scalar)
+                      _embed_apply, node_first_pass, taper_scalar)
 from .fields import load_fields
 from .reduced import ReducedElastic
 from .results import StepResult, _interp_pose, _vertex_areas, contact_samples
@@ -178,7 +178,7 @@ class Simulator:
         self._sweep = {}  # collider -> its motion since the last substep (_advance)
         self._nodes_q = None  # (q, (n + 1, 3) nodes): the last state's nodes (_nodes_at)
         self._all_free = bool(self.free.all())
-        self._Mh = (None, None, None)  # (h, M/h^2 + D/h, M/h^2 + D/h + K_spring)
+        self._Mh = (None, None)  # (h, M/h^2 + D/h + K_spring)
         self._H_base = (None, None, None)  # (h, H_el, M/h^2 + D/h + K_spring + H_el)
         self._He = None  # (d, d) lagged elastic Hessian
         self._schur = None  # (base Hessian, contact dofs, its block factors): _newton_step
@@ -686,10 +686,9 @@ class Simulator:
         if contact is not None:
             contact.q0 = q.copy()  # the state of its xs0 (the composed linear map)
         cref = [contact]
-        if self._Mh[0] != h:  # (h, M/h^2 + D/h, + K_spring: the quadratic terms' Hessian)
-            Mh = self.M / (h * h) + self.D / h
-            self._Mh = (h, Mh, Mh + self.K_spring)
-        Mh, A_in = self._Mh[1], self._Mh[2]
+        if self._Mh[0] != h:  # (h, M/h^2 + D/h + K_spring: the quadratic terms' Hessian)
+            self._Mh = (h, self.M / (h * h) + self.D / h + self.K_spring)
+        A_in = self._Mh[1]
         # backward Euler's quadratic terms about the prediction, d = q - q_pred:
         #   E_q = |q - q_pred|_M^2 / 2h^2 + |q - q_n|_D^2 / 2h + |q - q_t|_K^2 / 2 - f_g q
         #       = d^T A_in d / 2 + l^T d + const (const dropped: only differences within
