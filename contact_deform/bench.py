@@ -28,7 +28,7 @@ import json
 import os
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -445,6 +445,8 @@ def bench_node(opt: BenchOptions, model_dir: Path) -> dict:
         out[f"latency_ms_max_{tag}"] = r["latency_ms_max"]
         out[f"poses_sent_{tag}"], out[f"poses_used_{tag}"] = r["poses_sent"], r["poses_used"]
         out[f"steps_received_{tag}"] = r["steps_received"]
+        out[f"node_step_ms_median_{tag}"] = r.get("node_step_ms_median")
+        out[f"node_step_ms_p99_{tag}"] = r.get("node_step_ms_p99")
     return out
 
 

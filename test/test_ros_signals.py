@@ -40,6 +40,10 @@ def test_signal_closes_the_recording(tmp_path, sig):
     log, _ = proc.communicate(timeout=60)
     assert proc.returncode == 0, log
     assert "stopped after" in log
+    # the last line carries the node's step times, as the latency probe reads them
+    from contact_deform.ros.latency import node_step_times
+    med, p99 = node_step_times(log)
+    assert med is not None and 0 < med <= p99
     assert (out / "metadata.yaml").is_file()
     msgs = list(bag.read_messages(out))  # indexed read: needs the summary
     topics = {m.topic for m in msgs}

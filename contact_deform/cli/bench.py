@@ -93,7 +93,11 @@ def to_markdown(res: dict) -> str:
                  f"{nd['steps_received_500hz']} (500 Hz run); poses used / sent: "
                  f"{nd['poses_used_90hz']} / {nd['poses_sent_90hz']}, "
                  f"{nd['poses_used_500hz']} / {nd['poses_sent_500hz']} (a pose superseded before "
-                 f"any step used it is counted, not timed).")
+                 f"any step used it is counted, not timed). The node's own steps over each run "
+                 f"(its log; every step, with and without contact): median / p99 "
+                 f"{_f(nd.get('node_step_ms_median_90hz'))} / {_f(nd.get('node_step_ms_p99_90hz'))} "
+                 f"ms at 90 Hz, {_f(nd.get('node_step_ms_median_500hz'))} / "
+                 f"{_f(nd.get('node_step_ms_p99_500hz'))} ms at 500 Hz.")
     L += ["", "## Targets", "", "Judged on wall time; the thread-CPU figure (this process "
           "only, immune to the other load) is shown beside it.", "",
           "| target | measured | CPU-time figure | limit | met |", "|---|---|---|---|---|"]

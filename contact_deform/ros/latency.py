@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import subprocess
 import sys
 import time
@@ -91,19 +92,30 @@ def measure(rate: float, duration: float, scene: str = "hand", variant: str = "f
             ex.spin_once(timeout_sec=0.01)
     finally:
         proc.send_signal(2)
+        log = ""
         try:
-            proc.communicate(timeout=60)
+            log = proc.communicate(timeout=60)[0] or ""
         except subprocess.TimeoutExpired:
             proc.kill()
         ex.shutdown()
         node.destroy_node()
         rclpy.shutdown(context=ctx)
     lat = np.array([(got[k] - sent[k]) * 1e-6 for k in got])
+    med, p99 = node_step_times(log)
     return {"rate_hz": rate, "colliders": list(colliders), "poses_sent": len(sent),
             "poses_used": len(got), "steps_received": steps[0],
             "latency_ms_p50": float(np.percentile(lat, 50)) if len(lat) else None,
             "latency_ms_p99": float(np.percentile(lat, 99)) if len(lat) else None,
-            "latency_ms_max": float(lat.max()) if len(lat) else None}
+            "latency_ms_max": float(lat.max()) if len(lat) else None,
+            "node_step_ms_median": med, "node_step_ms_p99": p99}
+
+
+def node_step_times(log: str) -> tuple[float | None, float | None]:
+    """(median, p99) [ms] of the node's own steps over its run, from its last log line
+    ("stopped after N steps: step X ms median, Y ms p99, ..."), or Nones: they tell the
+    step's share of the latency from the transport's and the scheduler's."""
+    m = re.search(r"step ([0-9.]+) ms median, ([0-9.]+) ms p99", log or "")
+    return (float(m.group(1)), float(m.group(2))) if m else (None, None)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -332,7 +332,8 @@ def main(argv: list[str] | None = None) -> int:
             s = node.core.summary()
             node.get_logger().info(
                 f"stopped after {s['steps']} steps: step {s['step_ms_median']:.2f} ms median, "
-                f"{s['achieved_rate_hz']:.1f} Hz, counters {s['counters']}")
+                f"{s['step_ms_p99']:.2f} ms p99, {s['achieved_rate_hz']:.1f} Hz, "
+                f"counters {s['counters']}")
             node.destroy_node()
         rclpy.try_shutdown()
     return rc
