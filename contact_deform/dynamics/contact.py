@@ -167,14 +167,23 @@ def _rows(W, idx):
     return (W[0][idx], W[1][idx]) if isinstance(W, tuple) else W[idx]
 
 
-def _embed_apply(Ei: np.ndarray, Ew: np.ndarray, Un: np.ndarray) -> np.ndarray:
+def _embed_apply(Ei: np.ndarray, Ew: np.ndarray, Un: np.ndarray,
+                 rows: np.ndarray | None = None) -> np.ndarray:
     """(p, c) sum_l Ew[:, l] Un[Ei[:, l]] for padded embedding rows: node indices Ei (p, L)
     (padding: a zero row of Un), weights Ew (p, L), Un (n + 1, c) -- a csr product
     (scipy's kernel directly where available: the matrix constructor's checks cost more
-    than the product at a few thousand rows)."""
+    than the product at a few thousand rows). ``rows``: only those rows of Ei / Ew (read in
+    place by the compiled kernel for three columns, gathered otherwise)."""
+    kn = kernels.get()
+    if rows is not None:
+        if kn is not None and Ei.dtype == np.int64 and np.shape(Un)[1] == 3:
+            out = np.empty((len(rows), 3))
+            kn.embed_rows(Ei, kernels.f64(Ew), kernels.i64(rows),
+                          np.ascontiguousarray(Un, np.float64), out)
+            return out
+        Ei, Ew = Ei[rows], Ew[rows]
     p, L = Ei.shape
     Un = np.ascontiguousarray(Un, np.float64)
-    kn = kernels.get()
     if kn is not None and Ei.dtype == np.int64:
         out = np.empty((p, Un.shape[1]))
         kn.embed(np.ascontiguousarray(Ei), kernels.f64(Ew), Un, out)
@@ -516,13 +525,7 @@ class SurfaceContact:
             return du
         Ei, Ew = next(st.E for st in self.stages if st.field is not None and
                       st.nodes is not None)
-        kn = kernels.get()
-        if kn is not None and rows is not None and Ei.dtype == np.int64:
-            out = np.empty((n, 3))
-            kn.embed_rows(Ei, kernels.f64(Ew), kernels.i64(rows), Un, out)
-            du += out
-        else:
-            du += _embed_apply(Ei, Ew, Un) if rows is None else _embed_apply(Ei[rows], Ew[rows], Un)
+        du += _embed_apply(Ei, Ew, Un, rows)
         return du
 
     # ---- the displaced points ----------------------------------------------------------
@@ -684,7 +687,7 @@ class SurfaceContact:
         # the near rows: x = x0 + J0 (x_s - xs0), as in ``final``
         rows = self.active[self.near]
         if len(rows):
-            xs = _embed_apply(Ei[rows], Ew[rows], nodes)
+            xs = _embed_apply(Ei, Ew, nodes, rows)
             x[rows], _ = self._linear(xs, self.near, False)
             dn = x[rows] - xs
             if un2 is None:

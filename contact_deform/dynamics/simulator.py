@@ -520,7 +520,7 @@ class Simulator:
                 near = np.flatnonzero(r2 < (col.radius + fade + grow) ** 2)
                 c = np.inf
                 if len(near):
-                    xn = _embed_apply(self._emb_idx[near], self._emb_w[near], nodes)
+                    xn = _embed_apply(self._emb_idx, self._emb_w, nodes, near)
                     c = float(col.sdf_world(pose, xn)[0].min())
                 gain = taper_scalar(c, fade, fade)  # 1 at c <= 0, 0 at fade
                 if gain == 0.0:
@@ -724,9 +724,8 @@ class Simulator:
                 E += Ec
             return (E, g, H) if grad else E
 
-        every = self.config.elastic_hessian_every
-        refresh = [self._He is None or every <= 1 or (
-            self._n_substeps % every == 0 and self.point_basis_motion(self._q_He) > 1e-5)]
+        refresh = [self._He is None or self.config.elastic_hessian_every <= 1 or
+                   self._refresh_due()]
         self._n_substeps += 1
         q, it = self._newton(q, total, refresh)
         if q is not None and contact is not None and contact.margin_min is not None:
@@ -870,13 +869,18 @@ class Simulator:
         points; the line search keeps either safe). A caller with idle time between frames
         (the node, after publishing) so takes the refresh (2-3 ms on the hand) off the path
         from a pose to its mesh: the step finds the Hessian fresh. Returns whether it ran."""
-        every = self.config.elastic_hessian_every
-        if self._He is None or every <= 1 or self._n_substeps % every != 0 or \
-                self.point_basis_motion(self._q_He) <= 1e-5:
+        if self._He is None or self.config.elastic_hessian_every <= 1 or \
+                not self._refresh_due():
             return False
         _, _, self._He = self.elastic.energy_gradient_hessian(self.q)
         self._q_He = self.q.copy()
         return True
+
+    def _refresh_due(self) -> bool:
+        """The lagged elastic Hessian's schedule: every elastic_hessian_every-th substep,
+        if the state moved since the last refresh."""
+        return self._n_substeps % self.config.elastic_hessian_every == 0 and \
+            self.point_basis_motion(self._q_He) > 1e-5
 
     # ---- diagnostics ----------------------------------------------------------------------
     def kinetic_energy(self) -> float:
