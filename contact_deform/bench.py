@@ -7,7 +7,8 @@ Everything runs in one process, side by side, so ratios hold on a noisy machine:
   parked out of reach), the learned field's time inside the step (``prepare`` + ``evaluate``,
   timed by a transparent wrapper around the field runtime: the Simulator does not expose
   it) and the points it evaluated (``StepResult.field_points``), the plain full-space FEM
-  solve of the same contact (``fem.solver.solve_full``) and the ratio, mesh output (Marker
+  solve of the same contact (``fem.solver.solve_full``, on the cheapest load path shown to
+  reach the press's equilibrium: ``fem_solve``) and the ratio, mesh output (Marker
   TRIANGLE_LIST + PointCloud2: pre-serialised CDR build + rclpy publish of the bytes);
 - scaling: the hand at three render-surface resolutions with the same collider and the
   same tet mesh / subspace (scenes.yaml variants written to a temporary config);
@@ -219,9 +220,29 @@ def run_idle(sim, n: int) -> dict:
     return {"wall": np.asarray(wall), "cpu": np.asarray(cpu)}
 
 
-def fem_solve(scene, collider: str, pose: Pose) -> dict:
+# The FEM baseline's load paths (fem_solve): candidates, cheapest first, the reference path,
+# and how close [m] a candidate's solution must come to the reference's to count as the same
+# equilibrium.
+FEM_LOAD_STEPS = (1, 2, 4)
+FEM_REFERENCE_LOAD_STEPS = 8
+FEM_AGREEMENT_M = 1e-5
+
+
+def fem_solve(scene, collider: str, pose: Pose, load_steps=FEM_LOAD_STEPS,
+              reference_steps: int = FEM_REFERENCE_LOAD_STEPS,
+              agreement: float = FEM_AGREEMENT_M) -> dict:
     """The plain full-space FEM solve of the same contact from the rest shape (as
-    ``contact-deform-fem --full``: a free body holds its 20 % of nodes furthest away)."""
+    ``contact-deform-fem --full``: a free body holds its 20 % of nodes furthest away).
+
+    A penalty contact applied in one load step can settle in another equilibrium than the
+    quasi-static press: on the full hand, the cube's pose reached in 1, 2 or 3 steps ends
+    3.2-6.5 mm away from the pose reached in 4, 6 or 8 steps, with 1.1-3.6x its elastic plus
+    contact energy (measured; the 4-, 6- and 8-step solutions agree to 1 um). So the solve
+    the step is compared with must be shown to be the press's equilibrium: the reference
+    is the ``reference_steps`` load path (``load_path``: the collider advanced along the
+    contact normal), and the time reported is that of the cheapest of ``load_steps`` whose
+    converged solution lies within ``agreement`` of the reference's everywhere (the
+    reference's own time if none does, or if the reference did not converge)."""
     from .fem.solver import SolverSettings, solve_full
 
     x_s = scene.subspace.deform(scene.subspace.rest_state()).reshape(-1, 3)
@@ -229,13 +250,33 @@ def fem_solve(scene, collider: str, pose: Pose) -> dict:
     if fixed.size == 0:
         dist = np.linalg.norm(x_s - pose.t, axis=1)
         fixed = np.flatnonzero(dist >= np.quantile(dist, 0.8))
-    t0 = time.perf_counter()
-    res = solve_full(scene.mesh, scene.material, scene.colliders[collider], pose, fixed,
-                     SolverSettings(), x0=x_s)
-    sec = time.perf_counter() - t0
+
+    def solve(n: int):
+        t0 = time.perf_counter()
+        res = solve_full(scene.mesh, scene.material, scene.colliders[collider], pose, fixed,
+                         SolverSettings(load_steps=n), x0=x_s)
+        return res, time.perf_counter() - t0
+
+    ref, ref_sec = solve(reference_steps)
+    chosen, trials = (reference_steps, ref, ref_sec), []
+    for n in (load_steps if ref.converged else ()):
+        if n >= reference_steps:
+            break
+        res, sec = solve(n)
+        dx = float(np.abs(res.x - ref.x).max())
+        trials.append({"load_steps": n, "ms": 1e3 * sec, "iterations": int(res.iterations),
+                       "converged": bool(res.converged), "energy": float(res.energy),
+                       "max_distance_to_reference_mm": 1e3 * dx})
+        if res.converged and dx <= agreement:
+            chosen = (n, res, sec)
+            break
+    n, res, sec = chosen
     return {"fem_solve_ms": 1e3 * sec, "fem_iterations": int(res.iterations),
-            "fem_converged": bool(res.converged), "fem_nodes": int(scene.mesh.n_nodes),
-            "fem_tets": int(len(scene.mesh.tets))}
+            "fem_converged": bool(res.converged), "fem_load_steps": int(n),
+            "fem_reference_load_steps": int(reference_steps), "fem_reference_ms": 1e3 * ref_sec,
+            "fem_reference_converged": bool(ref.converged),
+            "fem_reference_energy": float(ref.energy), "fem_load_path_trials": trials,
+            "fem_nodes": int(scene.mesh.n_nodes), "fem_tets": int(len(scene.mesh.tets))}
 
 
 # ---- mesh output ------------------------------------------------------------------------
@@ -447,6 +488,7 @@ def bench_node(opt: BenchOptions, model_dir: Path) -> dict:
         out[f"steps_received_{tag}"] = r["steps_received"]
         out[f"node_step_ms_median_{tag}"] = r.get("node_step_ms_median")
         out[f"node_step_ms_p99_{tag}"] = r.get("node_step_ms_p99")
+        out[f"node_counters_{tag}"] = r.get("node_counters", {})
     return out
 
 

@@ -29,6 +29,7 @@ from . import render
 from .config import from_dict, read_yaml
 from .errors import DataError
 from .geometry import Pose
+from .paths import shown
 from .heldout import (HELDOUT_MODES, HELDOUT_TEXT, heldout_gaps, heldout_plan,  # noqa: F401
                       heldout_settings, make_heldout, plan_tasks)  # (re-exported)
 
@@ -294,11 +295,11 @@ def _methods(inp: Inputs, es: EvalSettings, log):
     model_pred = load_predictor(inp.model, scene)
     fcfg = model_pred.rt.config
     fns = {"contact_centric": method_fn(model_pred, sub)}
-    sources, trained = {"contact_centric": str(inp.model)}, {}
+    sources, trained = {"contact_centric": shown(inp.model)}, {}
     for name in ("dense", "object_space"):
         if inp.checkpoints.get(name):
             fns[name] = method_fn(load_predictor(inp.checkpoints[name], scene), sub)
-            sources[name] = str(inp.checkpoints[name])
+            sources[name] = shown(inp.checkpoints[name])
             continue
         log(f"evaluate: training the {name} baseline on {len(inp.train)} samples")
         if name == "dense":  # the same network without W(X) (Eq. 3)
@@ -432,8 +433,8 @@ def evaluate(inp: Inputs, out: str | Path, es: EvalSettings, log=print) -> dict:
     bound = 0.40 if scene.skeleton is not None else 0.30  # issue 3 acceptance
     report = {
         "scene": scene.name, "variant": scene.variant, "scene_digest": scene.digest(),
-        "collider": inp.collider, "model": str(inp.model), "train_data": str(inp.train_dir),
-        "heldout_data": str(inp.heldout_dir), "heldout_mode": es.heldout_mode,
+        "collider": inp.collider, "model": shown(inp.model), "train_data": shown(inp.train_dir),
+        "heldout_data": shown(inp.heldout_dir), "heldout_mode": es.heldout_mode,
         "train_configurations": len({int(s["config_index"]) for s in inp.train}),
         "train_samples": len(inp.train), "test_samples": len(inp.heldout),
         "test_configurations": len({int(s["config_index"]) for s in inp.heldout}),

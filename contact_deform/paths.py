@@ -26,3 +26,21 @@ def config_dir() -> Path:
 def models_dir() -> Path:
     """Shipped trained models (package data, so they travel with every install)."""
     return _PKG_DIR / "models"
+
+
+def shown(path) -> str:
+    """A path as reports print it: relative to the working directory when inside it, a
+    shipped model as ``contact_deform/models/<file>`` (wherever the package is installed),
+    anything else as given. Reports so do not carry one machine's absolute paths."""
+    p = Path(path)
+    try:
+        r = p.resolve()
+    except OSError:
+        return str(path)
+    for base, prefix in ((models_dir().resolve(), Path("contact_deform/models")),
+                         (Path.cwd().resolve(), Path())):
+        try:
+            return str(prefix / r.relative_to(base))
+        except ValueError:
+            continue
+    return str(path)

@@ -32,6 +32,12 @@ def test_quick_run_writes_json_and_markdown(tmp_path):
         assert s["steps_timed"] == 3 and s["steps_in_contact"] >= 1
         assert s["points_evaluated"] <= s["surface_vertices"]
         assert isinstance(s["fem_converged"], bool) and s["fem_iterations"] >= 1
+        # the baseline's load path: the reference's, or a cheaper one that reached it
+        assert s["fem_load_steps"] in (1, 2, 4, 8) and s["fem_reference_load_steps"] == 8
+        if s["fem_load_steps"] < 8:
+            last = s["fem_load_path_trials"][-1]
+            assert last["load_steps"] == s["fem_load_steps"] and last["converged"]
+            assert last["max_distance_to_reference_mm"] <= 1e3 * bench.FEM_AGREEMENT_M
         if s["kernels"]:  # the same window on the numpy path, side by side
             assert _finite_positive(s["step_ms_median_numpy"]) and s["kernels_speedup"] > 0
             assert s["kernels_max_vertex_difference_m"] < 1e-4
@@ -142,3 +148,50 @@ def test_targets_logic():
     assert met["mesh output, 20k vertices [ms]"] is False
     assert met["node pose -> mesh p99 at 90 Hz [ms]"] is None
     assert met["field time / proportional to points within reach"] is True
+
+
+class _FakeFem:
+    """solve_full stand-in: the solution of an n-step load path is x_ref + offsets[n]."""
+
+    def __init__(self, n_nodes, offsets, converged):
+        self.n, self.offsets, self.converged, self.calls = n_nodes, offsets, converged, []
+
+    def __call__(self, mesh, material, collider, pose, fixed, settings, x0=None):
+        from types import SimpleNamespace
+
+        k = settings.load_steps
+        self.calls.append(k)
+        return SimpleNamespace(x=np.full((self.n, 3), 0.01) + self.offsets[k], iterations=3 * k,
+                               converged=self.converged[k], energy=1.0 + self.offsets[k])
+
+
+@pytest.mark.parametrize("offsets, converged, expect_steps, expect_calls", [
+    # one step lands 1 mm away (another equilibrium), two steps agree to 0.1 um: two
+    ({1: 1e-3, 2: 1e-7, 4: 0.0, 8: 0.0}, {1: True, 2: True, 4: True, 8: True}, 2, [8, 1, 2]),
+    # two steps agree but stopped unconverged: four
+    ({1: 1e-3, 2: 1e-7, 4: 0.0, 8: 0.0}, {1: True, 2: False, 4: True, 8: True}, 4, [8, 1, 2, 4]),
+    # none agrees: the reference itself
+    ({1: 1e-3, 2: 2e-4, 4: 2e-5, 8: 0.0}, {1: True, 2: True, 4: True, 8: True}, 8, [8, 1, 2, 4]),
+    # the reference did not converge: no candidate can be checked against it
+    ({1: 0.0, 2: 0.0, 4: 0.0, 8: 0.0}, {1: True, 2: True, 4: True, 8: False}, 8, [8]),
+])
+def test_fem_baseline_takes_the_cheapest_load_path_that_reaches_the_reference(
+        monkeypatch, offsets, converged, expect_steps, expect_calls):
+    from contact_deform.fem import solver
+    from contact_deform.geometry import Pose
+    from contact_deform.scenes import build_scene
+
+    scene = build_scene("jelly", "small")
+    fake = _FakeFem(scene.mesh.n_nodes, offsets, converged)
+    monkeypatch.setattr(solver, "solve_full", fake)
+    out = bench.fem_solve(scene, "sphere", Pose(np.eye(3), np.array([0.0, 0.0, 0.07])))
+    assert fake.calls == expect_calls
+    assert out["fem_load_steps"] == expect_steps
+    assert out["fem_iterations"] == 3 * expect_steps
+    assert out["fem_converged"] == converged[expect_steps]
+    assert out["fem_reference_converged"] == converged[8]
+    tr = out["fem_load_path_trials"]
+    assert [t["load_steps"] for t in tr] == expect_calls[1:]
+    for t in tr:
+        assert t["max_distance_to_reference_mm"] == pytest.approx(1e3 * offsets[t["load_steps"]],
+                                                                  abs=1e-12)

@@ -220,3 +220,15 @@ def test_fields_trained_for_the_report_follow_the_models_recipe():
     assert ev.model_recipe({}) == {} and ev.model_recipe(None) == {}
     plain, _ = ev._train_cfg(ev.EvalSettings(), {})
     assert not plain.shared_handles and plain.val_by == "auto"
+
+
+def test_report_paths_are_shown_without_this_machines_prefix(tmp_path, monkeypatch):
+    from contact_deform.paths import models_dir, shown
+
+    assert shown(models_dir() / "duck_sphere.pt") == "contact_deform/models/duck_sphere.pt"
+    (tmp_path / "data").mkdir()
+    monkeypatch.chdir(tmp_path)
+    assert shown(tmp_path / "data" / "heldout") == "data/heldout"
+    assert shown("data/heldout") == "data/heldout"
+    outside = tmp_path.parent / "elsewhere" / "m.pt"
+    assert shown(outside) == str(outside)

@@ -44,6 +44,14 @@ def test_signal_closes_the_recording(tmp_path, sig):
     from contact_deform.ros.latency import node_step_times
     med, p99 = node_step_times(log)
     assert med is not None and 0 < med <= p99
+    # ... and its counters: no pose was ever published, so every step ran on the clock
+    import re
+
+    from contact_deform.ros.latency import node_counters
+    steps = int(re.search(r"stopped after (\d+) steps", log).group(1))
+    counters = node_counters(log)
+    assert steps > 0 and counters.get("clock_steps") == steps, log
+    assert "poses_held" not in counters
     assert (out / "metadata.yaml").is_file()
     msgs = list(bag.read_messages(out))  # indexed read: needs the summary
     topics = {m.topic for m in msgs}

@@ -50,7 +50,11 @@ def to_markdown(res: dict) -> str:
     L += ["", "Step times: wall (perf_counter) per Simulator.step(), frames with the collider in "
           "contact along the driver's press; CPU = thread CPU time of the same calls. Field = "
           "the field runtime's prepare + evaluate inside those steps (a timing wrapper). FEM = "
-          "fem.solver.solve_full of the deepest pose of the window, from the rest shape. Mesh "
+          "fem.solver.solve_full of the deepest pose of the window, from the rest shape, on the "
+          "cheapest load path (1, 2 or 4 steps) whose solution lies within 10 um of the 8-step "
+          "path's (a one-step press can settle in another equilibrium; load steps per scene: "
+          + ", ".join(f"{n} {s.get('fem_load_steps')}" for n, s in res["scenes"].items()) +
+          "). Mesh "
           "output = TriangleListMarker + PointCloudXYZ serialise + rclpy publish of both."]
     kr = [(n, s) for n, s in res["scenes"].items() if s.get("step_ms_median_numpy") is not None]
     if kr:

@@ -107,7 +107,8 @@ def measure(rate: float, duration: float, scene: str = "hand", variant: str = "f
             "latency_ms_p50": float(np.percentile(lat, 50)) if len(lat) else None,
             "latency_ms_p99": float(np.percentile(lat, 99)) if len(lat) else None,
             "latency_ms_max": float(lat.max()) if len(lat) else None,
-            "node_step_ms_median": med, "node_step_ms_p99": p99}
+            "node_step_ms_median": med, "node_step_ms_p99": p99,
+            "node_counters": node_counters(log)}
 
 
 def node_step_times(log: str) -> tuple[float | None, float | None]:
@@ -116,6 +117,19 @@ def node_step_times(log: str) -> tuple[float | None, float | None]:
     step's share of the latency from the transport's and the scheduler's."""
     m = re.search(r"step ([0-9.]+) ms median, ([0-9.]+) ms p99", log or "")
     return (float(m.group(1)), float(m.group(2))) if m else (None, None)
+
+
+def node_counters(log: str) -> dict:
+    """The node's counters from its last log line ("... counters {...}"): how its steps were
+    triggered (``clock_steps``: due on the clock without a fresh pose; ``poses_held``: a fresh
+    pose found the simulation a whole input_lead ahead), gathers, skips. {} if absent."""
+    import ast
+
+    m = re.search(r"counters (\{[^}]*\})", log or "")
+    try:
+        return dict(ast.literal_eval(m.group(1))) if m else {}
+    except (ValueError, SyntaxError):
+        return {}
 
 
 def main(argv: list[str] | None = None) -> int:

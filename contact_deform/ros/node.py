@@ -224,7 +224,11 @@ class ContactDeformNode(Node):
                 core.warn("clock_skip", f"simulation {lag * 1e-6:.0f} ms behind the clock: "
                           f"skipping {skip} steps (step time above dt?)", now)
             elif core.stamp_ns(core.stats.steps + 1) > now + lead_ns:
+                if lead_ns:  # a fresh pose, but the simulation is a whole lead ahead
+                    core.count("poses_held")
                 return
+        if not lead_ns:
+            core.count("clock_steps")  # due on the clock, no fresh pose
         if self.recorder is not None:
             core.extra_status.update(self.recorder.status())
         self._take_pending()
