@@ -11,7 +11,7 @@ contact_deform_node:
     sim_config: ""                  # "" = config/sim.yaml
     sim_rate: 90.0
     input_lead: 1.0                 # a fresh pose runs the next step up to 1 dt early
-    input_poll_rate: 360.0          # [Hz] inputs polled at this rate; 0 = a callback per message
+    input_poll_rate: 1000.0         # [Hz] inputs polled at this rate; 0 = a callback per message
     input_gather: 0.001             # [s] a fresh pose waits up to this for the other colliders' (0 = off)
     max_lag: 0.25                   # [s] behind the clock by more: skip ahead (counted)
     catch_up_tolerance: 1.0e-4      # [m] over 2 steps behind: a coarser Newton stop until caught up

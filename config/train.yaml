@@ -20,6 +20,13 @@ train:
   relative_weighting: true  # each sample weighted by 1 / its mean |r|^2 (the report's error is per sample)
   weight_floor: 0.25    # ... capped at 1 / (0.25 x the median sample's rms |r|)^2 (grazing contacts)
   reach_energy: 0.99    # the field's reach: radius holding 99% of each sample's |r|^2 (max over samples)
+  reach_from: validation  # ... cut to the smallest radius (>= the collider's bounding radius +
+                        # reach_floor_margin) whose validation error, u = 0 beyond it, is within
+                        # reach_tolerance of the least up to the energy radius ("energy": no cut).
+                        # The far targets (null-space counter-displacement, bending fingers) are
+                        # barely learnt: the cut lowered every shipped field's validation error
+  reach_tolerance: 0.005
+  reach_floor_margin: 0.01  # [m]
   val_fraction: 0.2     # configurations held out for validation / early stopping
   patience: 30
   max_steps_per_epoch: 100  # an epoch: a random subset of <= 100 steps (~18 ms each on CPU at 4096)

@@ -171,7 +171,8 @@ def score(fn, samples: list[dict], scene, collider, timed: bool = True) -> dict:
 
 # the training choices of the evaluated checkpoint that the fields trained here copy
 # (the dense ablation, the network sizes, the configuration sweep): same recipe, quick length
-RECIPE_KEYS = ("shared_handles", "specific_decay", "val_by", "outlier_ratio")
+RECIPE_KEYS = ("shared_handles", "specific_decay", "val_by", "outlier_ratio", "reach_from",
+               "reach_tolerance", "reach_floor_margin")
 
 
 def model_recipe(meta: dict | None) -> dict:
@@ -201,7 +202,8 @@ def train_contact(samples, scene, fcfg, es: EvalSettings, collider: str,
     tc, _ = _train_cfg(es, recipe)
     fcfg = dataclasses.replace(fcfg, n_handles=scene.subspace.n_handles)
     frame = field_frame(scene.colliders[collider])
-    res = train_field(samples, scene.mesh, scene.subspace, fcfg, tc, frame=frame)
+    res = train_field(samples, scene.mesh, scene.subspace, fcfg, tc, frame=frame,
+                      collider_radius=scene.colliders[collider].radius)
     meta = {"reach": res.metrics["reach"], "max_displacement": res.metrics["max_displacement"],
             "frame": frame}
     return FieldRuntime(res.model, meta=meta), res.metrics

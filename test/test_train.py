@@ -185,8 +185,10 @@ def test_baselines_train_and_round_trip(tmp_path):
 
 def test_cli_trains_from_a_sample_directory_and_records_the_command(tmp_path, monkeypatch):
     mesh, sub = toy_subspace(shape=(4, 2, 2))
+    from contact_deform.colliders import Sphere
+
     scene = SimpleNamespace(name="toy", variant="small", mesh=mesh, subspace=sub,
-                            digest=lambda: "feed")
+                            digest=lambda: "feed", colliders={"sphere": Sphere(0.02)})
     fake = types.ModuleType("contact_deform.scenes")
     fake.build_scene = lambda name, variant="full": scene
     monkeypatch.setitem(sys.modules, "contact_deform.scenes", fake)
@@ -220,6 +222,16 @@ def test_cli_trains_from_a_sample_directory_and_records_the_command(tmp_path, mo
                  "--shared-handles", "--val-by", "location", "--no-progress"]) == 0
     meta = load_field(tmp_path / "s.pt", scene).meta
     assert meta["train_config"]["shared_handles"] and meta["train_config"]["val_by"] == "location"
+    # the reach: cut on the validation split, never inside the collider's radius + margin
+    # (config default), or the targets' energy radius (--reach-from energy)
+    assert meta["train_config"]["reach_from"] == "validation"
+    assert 0.02 + meta["train_config"]["reach_floor_margin"] - 1e-12 <= meta["reach"] \
+        <= meta["metrics"]["reach_energy_radius"] + 1e-12
+    assert main(["--data", str(data), "--out", str(tmp_path / "e.pt"), "--epochs", "2",
+                 "--reach-from", "energy", "--no-progress"]) == 0
+    meta = load_field(tmp_path / "e.pt", scene).meta
+    assert meta["train_config"]["reach_from"] == "energy"
+    assert meta["reach"] == meta["metrics"]["reach_energy_radius"]
     scene.digest = lambda: "beef"  # the scene changed since the samples were made
     assert main(["--data", str(data), "--out", str(tmp_path / "x.pt"), "--no-progress"]) == 2
     assert not (tmp_path / "x.pt").exists()
@@ -254,3 +266,51 @@ def test_shared_blocks_and_location_validation_recover_the_analytic_field():
     assert err < 0.05, err
     with pytest.raises(Exception, match="val_by"):
         build_data(train, mesh, sub, TrainConfig(val_by="rotation"))
+
+
+def test_prediction_reach_errors_match_a_direct_computation(trained):
+    from contact_deform.field.train import prediction_reach
+
+    mesh, sub, train, res = trained
+    cfg = TrainConfig(**FAST)
+    data = build_data(train, mesh, sub, cfg)
+    T = _Tensors(data, np.ones(len(train), bool), res.normalisation, torch.device("cpu"))
+    floor, tol = 0.03, 0.01
+    curve = prediction_reach(res.model, T, data.reach, floor, tol)
+    radii, errors = np.array(curve["radii"]), np.array(curve["errors"])
+    assert radii[0] == pytest.approx(floor) and radii[-1] == pytest.approx(data.reach)
+    # the same errors from the runtime's predictions, cut at each radius (u = 0 beyond)
+    rt = FieldRuntime(res.model)
+    direct = np.zeros((len(train), len(radii)))
+    for i, s in enumerate(train):
+        z = (sub.deform(s["q"]) - s["t"]) @ s["R"]
+        rt.prepare(sub.frames(s["q"]), s["R"], s["t"])
+        r_hat, _ = rt.evaluate(z, sub.weights)
+        r = np.asarray(s["r"], np.float64)
+        d = np.linalg.norm(z, axis=1)
+        for j, rad in enumerate(radii):
+            e = np.where(d <= rad, ((r_hat - r) ** 2).sum(1), (r ** 2).sum(1))
+            direct[i, j] = np.sqrt(e.sum() / (r ** 2).sum())
+    np.testing.assert_allclose(errors, direct.mean(0), rtol=1e-3, atol=1e-4)
+    # the bump exp(-|z|^2 / SIG^2) holds e^-2 of its energy beyond |z| = SIG: cut well inside,
+    # the error is large; the chosen radius is the first within tol of the smallest error
+    assert errors[0] > 0.3 > errors[-1]
+    k = int(np.argmax(errors <= errors.min() + tol))
+    assert curve["radius"] == radii[k] and np.all(errors[:k] > errors.min() + tol)
+    assert errors[k] < 0.1
+
+
+def test_reach_from_validation_sets_the_checkpoint_reach():
+    mesh, sub = toy_subspace()
+    train = synthetic_samples(mesh, sub, 3, 20, seed=3)
+    base = dict(FAST, epochs=4)
+    fc = FieldConfig(sub.n_handles, (16, 16))
+    e = train_field(train, mesh, sub, fc, TrainConfig(**base, reach_from="energy")).metrics
+    v = train_field(train, mesh, sub, fc, TrainConfig(**base), collider_radius=0.02).metrics
+    assert e["reach"] == e["reach_energy_radius"] and e["reach_from"] == "energy"
+    assert v["reach"] == v["reach_curve"]["radius"] and v["reach_from"] == "validation"
+    assert 0.02 + TrainConfig().reach_floor_margin <= v["reach"] + 1e-12 <= v["reach_energy_radius"] + 1e-12
+    from contact_deform.errors import DataError
+
+    with pytest.raises(DataError, match="reach_from"):
+        train_field(train, mesh, sub, fc, TrainConfig(**base, reach_from="nearest"))

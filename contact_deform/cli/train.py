@@ -25,7 +25,7 @@ from ..field.baselines import ObjectSpaceConfig, train_object_space
 from ..field.checkpoint import save_checkpoint
 from ..field.data import SampleSet
 from ..field.model import FieldConfig
-from ..field.train import VAL_BY, TrainConfig, train_field
+from ..field.train import REACH_FROM, VAL_BY, TrainConfig, train_field
 
 METHODS = ("contact_centric", "dense", "object_space")
 
@@ -49,6 +49,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "per-handle ones (TrainConfig.shared_handles; saved as the plain field)")
     p.add_argument("--val-by", choices=VAL_BY,
                    help="validation groups (default: config, auto)")
+    p.add_argument("--reach-from", choices=REACH_FROM,
+                   help="where the field's reach comes from: the targets' energy radius, or "
+                        "the validation error (TrainConfig.reach_from; default: config, validation)")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
 
@@ -82,7 +85,7 @@ def main(argv=None) -> int:
         ocfg = from_dict(ObjectSpaceConfig, raw.get("object_space", {}), "train.yaml:object_space")
         over = {k: v for k, v in (("epochs", args.epochs), ("device", args.device),
                                   ("seed", args.seed), ("outlier_ratio", args.outlier_ratio),
-                                  ("val_by", args.val_by))
+                                  ("val_by", args.val_by), ("reach_from", args.reach_from))
                 if v is not None}
         if args.shared_handles:
             over["shared_handles"] = True
@@ -119,7 +122,8 @@ def main(argv=None) -> int:
         else:
             fcfg = dataclasses.replace(fcfg, n_handles=scene.subspace.n_handles)
             frame = field_frame(meta.get("collider_params"))
-            res = train_field(chosen, scene.mesh, scene.subspace, fcfg, tcfg, frame=frame)
+            res = train_field(chosen, scene.mesh, scene.subspace, fcfg, tcfg, frame=frame,
+                              collider_radius=scene.colliders[meta["collider"]].radius)
             metrics = res.metrics
             ck_meta.update(metrics=metrics, reach=metrics["reach"], frame=frame,
                            max_displacement=metrics["max_displacement"],

@@ -50,6 +50,18 @@ class TrainConfig:
     # the report set u = 0): the smallest radius holding this share of every training
     # sample's sum |r|^2 (the largest over samples). 1.0: the farthest near-contact node.
     reach_energy: float = 0.99
+    # Where the reach comes from: "energy" (the radius above) or "validation": the smallest
+    # radius, not below the collider's bounding radius + reach_floor_margin, at which the
+    # validation split's mean relative error, with u = 0 beyond it as at run time, is within
+    # reach_tolerance of the smallest such error up to the energy radius
+    # (``prediction_reach``). Targets that are not local (the null-space counter-displacement
+    # spread over a handle's region; a pressed finger bending) put the energy radius far
+    # out, where the trained field predicts little of them: cutting it there lowered the
+    # validation error on every shipped field (measured). The field then runs only where it
+    # measurably helps (model only what the scene needs).
+    reach_from: str = "validation"
+    reach_tolerance: float = 0.005
+    reach_floor_margin: float = 0.01  # [m]
     # The first layer's handle blocks as one shared block plus small per-handle ones
     # (ContactField.add_shared_block); specific_decay: L2 weight on the per-handle parts
     # (sum of squares, in units of the loss). Off: independent blocks (the plain Eq. 4 fit).
@@ -255,6 +267,39 @@ def evaluate_split(model: ContactField, T: _Tensors, edge_weight: float, chunk: 
     return out
 
 
+@torch.no_grad()
+def prediction_reach(model: ContactField, T: _Tensors, energy_reach: float, floor: float,
+                     tolerance: float, n_radii: int = 24, chunk: int = 65536) -> dict:
+    """The validation errors of the field cut at radii about the collider origin (u = 0 at
+    points with |z| > radius, as the run time and the report evaluate it), and the smallest
+    radius in [floor, energy_reach] whose mean relative error per sample is within
+    ``tolerance`` of the smallest on that grid. Returns {"radius", "radii", "errors"}."""
+    dev = T.nodes[0].device
+    S = len(T.sw)
+    sid, _, zn, rn = T.nodes
+    z = zn * model.z_std + model.z_mean  # collider frame [m]
+    dist = torch.linalg.norm(z, dim=1)
+    e_in = torch.empty(len(sid), device=dev, dtype=torch.float64)
+    for a in range(0, len(sid), chunk):
+        sel = torch.arange(a, min(a + chunk, len(sid)), device=dev)
+        e_in[sel] = (((_predict(model, T, T.nodes, sel) - rn[sel]) * model.r_std) ** 2).sum(1).double()
+    e_out = ((rn * model.r_std) ** 2).sum(1).double()  # the error where u = 0
+    ref = torch.zeros(S, device=dev, dtype=torch.float64).index_add_(0, sid, e_out)
+    has = ref > 1e-12
+    lo = min(max(floor, 0.0), energy_reach)
+    radii = np.unique(np.concatenate([np.linspace(lo, energy_reach, n_radii), [energy_reach]]))
+    errors = []
+    for rad in radii:
+        inside = dist <= float(rad)
+        se = torch.zeros(S, device=dev, dtype=torch.float64).index_add_(
+            0, sid, torch.where(inside, e_in, e_out))
+        errors.append(float(torch.sqrt(se[has] / ref[has]).mean()) if bool(has.any()) else 0.0)
+    errors = np.asarray(errors)
+    ok = errors <= errors.min() + tolerance
+    return {"radius": float(radii[np.argmax(ok)]), "radii": radii.tolist(),
+            "errors": errors.tolist()}
+
+
 @dataclass
 class TrainResult:
     model: ContactField
@@ -277,9 +322,16 @@ def drop_outliers(samples, ratio: float, log=None):
     return kept
 
 
+REACH_FROM = ("energy", "validation")  # TrainConfig.reach_from
+
+
 def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainConfig,
-                log=None, frame: str = "collider") -> TrainResult:
-    """Train a contact field on ``samples`` (a SampleSet or any sequence of sample dicts)."""
+                log=None, frame: str = "collider", collider_radius: float = 0.0) -> TrainResult:
+    """Train a contact field on ``samples`` (a SampleSet or any sequence of sample dicts).
+    collider_radius: the collider's bounding radius about its origin [m], the least reach
+    ``reach_from: validation`` may choose (with ``reach_floor_margin``)."""
+    if cfg.reach_from not in REACH_FROM:
+        raise DataError(f"TrainConfig.reach_from must be one of {REACH_FROM}, found {cfg.reach_from!r}")
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     t0 = time.perf_counter()
@@ -351,12 +403,18 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
     model.load_state_dict(best_state)
     model.fold_shared_block()
     model.eval()
+    reach = data.reach
+    curve = prediction_reach(model, Tva if Tva is not None else Ttr, data.reach,
+                             collider_radius + cfg.reach_floor_margin, cfg.reach_tolerance)
+    if cfg.reach_from == "validation":
+        reach = curve["radius"]
     metrics = {"best_epoch": best_epoch, "epochs_run": len(history),
                "train": evaluate_split(model, Ttr, cfg.edge_weight),
                "val": evaluate_split(model, Tva, cfg.edge_weight) if Tva is not None else None,
                "n_samples": data.n_samples, "n_train_samples": int(tr_s.sum()),
                "n_val_samples": int(val_s.sum()), "n_points": int(Ttr.n_nodes),
-               "n_edges": int(Ttr.n_edges), "reach": data.reach,
+               "n_edges": int(Ttr.n_edges), "reach": reach, "reach_energy_radius": data.reach,
+               "reach_from": cfg.reach_from, "reach_curve": curve,
                "max_displacement": data.max_displacement, "device": str(dev), "frame": frame,
                "seconds": time.perf_counter() - t0}
     return TrainResult(model.cpu(), norm, history, metrics)

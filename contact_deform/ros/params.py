@@ -30,7 +30,7 @@ class NodeConfig:
     sim_config: str = ""                # sim settings file (default config/sim.yaml)
     sim_rate: float = 90.0              # simulation steps per second (dt = 1 / sim_rate)
     input_lead: float = 1.0             # a fresh pose runs the next step up to this x dt early
-    input_poll_rate: float = 360.0      # [Hz] inputs taken by polling at this rate (at least
+    input_poll_rate: float = 1000.0     # [Hz] inputs taken by polling at this rate (at least
                                         # 2 x sim_rate), not woken per message; 0 = a callback
                                         # per message (a fresh pose steps at once)
     input_gather: float = 0.001         # [s] a step run by a fresh pose first waits up to this
