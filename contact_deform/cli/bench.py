@@ -24,6 +24,8 @@ def _f(v, nd=2) -> str:
 
 def to_markdown(res: dict) -> str:
     """bench.md: the per-scene table, scaling, node latency and the target checks."""
+    from ..bench import FEM_AGREEMENT_M, FEM_LOAD_STEPS, FEM_REFERENCE_LOAD_STEPS
+
     env = res["environment"]
     L = ["# contact-deform-bench", "",
          f"Started {env['started']}; {env['cpus']} CPUs, load average {_f(env['loadavg'][0])} "
@@ -51,7 +53,8 @@ def to_markdown(res: dict) -> str:
           "contact along the driver's press; CPU = thread CPU time of the same calls. Field = "
           "the field runtime's prepare + evaluate inside those steps (a timing wrapper). FEM = "
           "fem.solver.solve_full of the deepest pose of the window, from the rest shape, on the "
-          "cheapest load path (1, 2 or 4 steps) whose solution lies within 10 um of the 8-step "
+          f"cheapest load path ({', '.join(map(str, FEM_LOAD_STEPS))} steps) whose solution lies "
+          f"within {FEM_AGREEMENT_M * 1e6:g} um of the {FEM_REFERENCE_LOAD_STEPS}-step "
           "path's (a one-step press can settle in another equilibrium; load steps per scene: "
           + ", ".join(f"{n} {s.get('fem_load_steps')}" for n, s in res["scenes"].items()) +
           "). Mesh "

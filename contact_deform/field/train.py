@@ -287,7 +287,7 @@ def prediction_reach(model: ContactField, T: _Tensors, energy_reach: float, floo
     ref = torch.zeros(S, device=dev, dtype=torch.float64).index_add_(0, sid, e_out)
     has = ref > 1e-12
     lo = min(max(floor, 0.0), energy_reach)
-    radii = np.unique(np.concatenate([np.linspace(lo, energy_reach, n_radii), [energy_reach]]))
+    radii = np.unique(np.linspace(lo, energy_reach, n_radii))  # ends at energy_reach
     errors = []
     for rad in radii:
         inside = dist <= float(rad)
