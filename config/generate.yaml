@@ -13,6 +13,7 @@ defaults:
   region_min_z_fraction: 0.0
   region_box: null            # [[x0,y0,z0],[x1,y1,z1]] rest frame [m]: contact only inside
   normal_smoothing: 2
+  press_step: null            # [m] reach each depth by a press in steps of at most this (null: one step)
   skip_configurations: 0      # held-out sets: skip the training set's furthest-point picks
   skip_locations: 0
   skip_rotations: 0

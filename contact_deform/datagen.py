@@ -70,6 +70,17 @@ class GenerateSettings:
     # solved once without contact; samples store r = R^T (d - d_free) and r_free = R^T d_free.
     # (Our choice; the paper's Sec. 4.3 text does not separate the two.)
     subtract_free: bool = True
+    # Reach each depth by a quasi-static press: from the previous depth of its task (or
+    # from first touch), in load steps of at most this depth [m]. None: one step per depth
+    # (the shipped data sets). A deep press solved in one step can settle in another
+    # equilibrium: the nodes that start inside the collider are pushed out sideways. On the
+    # full jelly, one-step presses of 16 mm differ from the 8-step press by 55-79% of |d|.
+    press_step: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.press_step is not None and not float(self.press_step) > 0:
+            raise ConfigError(f"GenerateSettings.press_step: expected a depth > 0 [m] or null, "
+                              f"found {self.press_step!r}")
 
 
 def _merge(base: dict, over: dict) -> dict:
@@ -101,6 +112,8 @@ def solver_settings(settings: GenerateSettings):
 def _request(scene, collider_name: str, settings: GenerateSettings) -> dict:
     s = to_dict(settings)
     s.pop("jobs")
+    if s.get("press_step") is None:
+        s.pop("press_step", None)  # plans made before the setting existed still resume
     return {"scene": scene.name, "variant": scene.variant, "collider": collider_name,
             "scene_digest": scene.digest(), "settings": s}
 
@@ -211,7 +224,7 @@ _STATE: dict[str, Any] = {}
 
 
 def _init_worker(scene_name: str, variant: str, collider_name: str, solver_dict: dict,
-                 out: str, subtract_free: bool = False) -> None:
+                 out: str, subtract_free: bool = False, press_step: float | None = None) -> None:
     """Per process: build the scene and the solver once."""
     from .fem.solver import NullSpaceSolver, SolverSettings
     from .scenes import build_scene
@@ -219,7 +232,7 @@ def _init_worker(scene_name: str, variant: str, collider_name: str, solver_dict:
     scene = build_scene(scene_name, variant)
     settings = from_dict(SolverSettings, dict(solver_dict), "generate.solver")
     _STATE.update(scene=scene, collider=scene.colliders[collider_name], out=Path(out),
-                  subtract_free=bool(subtract_free), free={},
+                  subtract_free=bool(subtract_free), free={}, press_step=press_step,
                   solver=NullSpaceSolver(scene.mesh, scene.material, scene.subspace.basis,
                                          scene.fixed_nodes, settings))
 
@@ -254,6 +267,28 @@ def _free_relaxation(config_index: int, q: np.ndarray, xs: np.ndarray) -> np.nda
     return cache[config_index]
 
 
+def press_path(R: np.ndarray, t_end, normal, depth_end: float, depth_start: float,
+               max_step: float | None) -> list:
+    """Collider poses pressing from ``depth_start`` to ``depth_end`` along -normal in equal
+    steps of at most ``max_step`` [m], ending at (R, t_end), the pose of ``depth_end``
+    (``sampling.place_collider`` moves the collider by -normal per unit depth). One pose
+    when ``max_step`` is None."""
+    from .geometry import Pose
+
+    R = np.asarray(R, dtype=np.float64).reshape(3, 3)
+    t_end = np.asarray(t_end, dtype=np.float64).reshape(3)
+    if max_step is None:
+        return [Pose(R, t_end)]
+    if not max_step > 0:
+        raise DataError(f"press_step must be > 0 [m] or null, got {max_step!r}")
+    nrm = np.asarray(normal, dtype=np.float64).reshape(3)
+    nrm = nrm / np.linalg.norm(nrm)
+    span = max(float(depth_end) - float(depth_start), 0.0)
+    n = max(1, int(np.ceil(span / max_step - 1e-9)))
+    depths = float(depth_end) - span + span * np.arange(1, n + 1) / n
+    return [Pose(R, t_end + (float(depth_end) - dk) * nrm) for dk in depths]
+
+
 def _solve_task(job: dict, report=None) -> list[dict]:
     """Solve one task's depths m0.. in order, warm-started; write the pending ones.
     Returns one record per written or failed sample (or hands each to ``report`` as soon
@@ -266,6 +301,8 @@ def _solve_task(job: dict, report=None) -> list[dict]:
     R = np.asarray(job["R"]).reshape(3, 3)
     xs = scene.subspace.deform(q)
     d = None if job["d0"] is None else np.asarray(job["d0"])
+    # the depth that the warm start d was solved at (0: first touch)
+    d_depth = 0.0 if d is None else float(job["depths"][job["m0"] - 1])
     recs: list[dict] = []
     emit = recs.append if report is None else (lambda rec: report([rec]))
     d_free = np.zeros_like(xs)
@@ -284,20 +321,22 @@ def _solve_task(job: dict, report=None) -> list[dict]:
     for m in range(job["m0"], job["m_end"]):
         idx = job["samples"][m]
         pose = Pose(R, job["translations"][m])
+        path = press_path(R, pose.t, job["normal"], job["depths"][m], d_depth,
+                          _STATE.get("press_step"))
         rec = {"index": idx, "task": job["task"], "depth": job["depths"][m]}
         try:
-            res = solver.solve(xs, collider, pose, d)
+            res = solver.solve(xs, collider, path[0] if len(path) == 1 else path, d)
             ok = np.all(np.isfinite(res.d)) and np.isfinite(res.residual)
         except Exception as e:  # noqa: BLE001 - recorded in failed.jsonl, never dropped
             res, ok, rec["reason"] = None, False, f"{type(e).__name__}: {e}"
         if not ok:
             rec.setdefault("reason", "non-finite solution")
             rec["status"] = "failed"
-            d = None  # next depth starts cold
+            d, d_depth = None, 0.0  # next depth starts cold
             if m in job["pending"]:
                 emit(rec)
             continue
-        d = res.d
+        d, d_depth = res.d, float(job["depths"][m])
         if m in job["pending"]:
             write_sample(out, idx, q=q, R=R, t=pose.t, depth=job["depths"][m],
                          contact_node=job["contact_node"], config_index=job["config_index"],
@@ -309,7 +348,8 @@ def _solve_task(job: dict, report=None) -> list[dict]:
                          converged=bool(res.converged), iterations=int(res.iterations),
                          residual=float(res.residual), seconds=float(res.seconds),
                          force=res.force, max_penetration=float(res.max_penetration),
-                         cg_iterations=int(res.cg_iterations))
+                         cg_iterations=int(res.cg_iterations),
+                         press_steps=len(path))  # load steps from the previous depth
             rec.update(status="ok" if res.converged else "not_converged",
                        seconds=float(res.seconds), iterations=int(res.iterations),
                        residual=float(res.residual))
@@ -469,7 +509,7 @@ def _generate(scene, collider_name, out, settings, limit, retry_failed, progress
         bar.update(len(recs))
 
     init = (scene.name, scene.variant, collider_name, dict(settings.solver), str(out),
-            settings.subtract_free)
+            settings.subtract_free, settings.press_step)
     try:
         if settings.jobs <= 1 or len(jobs) <= 1:
             _init_worker(*init)

@@ -273,3 +273,64 @@ def test_targets_hold_only_what_contact_adds(full_run):
     rest = [z for z in s if np.allclose(z["q"], scene.subspace.rest_state())]
     for z in rest:  # the rest state is in equilibrium: nothing to subtract
         assert np.abs(z["r_free"]).max() <= 1e-9
+
+
+def test_press_path_steps_to_the_planned_pose():
+    """The press passes through place_collider's pose at each intermediate depth, in equal
+    steps no larger than press_step, and ends at the planned pose."""
+    from contact_deform.field.sampling import place_collider
+
+    scene = build_scene("jelly", "small")
+    col = scene.colliders[COLLIDER]
+    R = np.linalg.qr(np.random.default_rng(3).normal(size=(3, 3)))[0]
+    R *= np.sign(np.linalg.det(R))
+    point, normal = np.array([0.01, -0.02, 0.06]), np.array([0.3, 0.1, 1.0])
+    end = place_collider(col, R, point, normal, 0.011).t
+    path = datagen.press_path(R, end, normal, 0.011, 0.004, 0.002)
+    assert len(path) == 4  # 7 mm in steps of at most 2 mm
+    for k, p in enumerate(path, 1):
+        want = place_collider(col, R, point, normal, 0.004 + 0.007 * k / 4)
+        assert np.allclose(p.t, want.t, atol=1e-14) and np.array_equal(p.R, R)
+    assert np.array_equal(path[-1].t, end)
+    assert len(datagen.press_path(R, end, normal, 0.011, 0.0, None)) == 1
+    assert len(datagen.press_path(R, end, normal, 0.004, 0.004, 0.002)) == 1  # no depth to go
+    with pytest.raises(DataError, match="press_step"):
+        datagen.press_path(R, end, normal, 0.011, 0.0, 0.0)
+    with pytest.raises(ConfigError, match="press_step"):
+        datagen.load_settings("jelly", "small", {"press_step": -0.001})
+
+
+def test_pressed_samples_are_the_equilibrium_of_one_continuous_press(tmp_path):
+    """With press_step, each stored target is what one quasi-static press from first touch
+    reaches; the plan of a run without the setting stays as it was (old sets resume)."""
+    from contact_deform.config import from_dict
+    from contact_deform.fem.solver import NullSpaceSolver, SolverSettings
+
+    out = tmp_path / "pressed"
+    args = ["--scene", "jelly", "--variant", "small", "--collider", COLLIDER, "--out", str(out),
+            "--configurations", "1", "--locations", "2", "--rotations", "1", "--depths", "2",
+            "--max-depth", "0.01", "--press-step", "0.002", "--jobs", "2", "--no-progress",
+            "--summary", str(tmp_path / "s.json")]
+    assert cli.main(args) == 0  # two worker processes: the setting reaches them
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary["ok"] == 4 and summary["failed"] == 0 and summary["not_converged"] == 0
+    s = SampleSet(out)
+    assert s.meta["sampling"]["press_step"] == 0.002
+    scene = build_scene("jelly", "small")
+    col = scene.colliders[COLLIDER]
+    solver = NullSpaceSolver(scene.mesh, scene.material, scene.subspace.basis, scene.fixed_nodes,
+                             from_dict(SolverSettings, dict(s.meta["solver"])))
+    plan = json.loads((out / "plan.json").read_text())
+    for z in s:
+        task = plan["tasks"][int(z["index"]) // 2]
+        xs = scene.subspace.deform(z["q"])
+        d_free = z["r_free"].astype(np.float64) @ z["R"].T
+        path = datagen.press_path(z["R"], z["t"], task["normal"], float(z["depth"]), 0.0, 0.001)
+        ref = solver.solve(xs, col, path, d_free)  # another step size, one press from contact
+        d = z["r"].astype(np.float64) @ z["R"].T
+        assert np.abs(d - (ref.d - d_free)).max() <= 1e-4 * np.abs(ref.d - d_free).max()
+        m = int(z["index"]) % 2  # pressed from first touch (m = 0) or from the first depth
+        start = 0.0 if m == 0 else task["depths"][0]
+        assert int(z["press_steps"]) == int(np.ceil((task["depths"][m] - start) / 0.002))
+        assert int(z["press_steps"]) >= 2 or m == 1
+    assert "press_step" not in datagen._request(scene, COLLIDER, _settings())["settings"]
