@@ -72,9 +72,11 @@ class GenerateSettings:
     subtract_free: bool = True
     # Reach each depth by a quasi-static press: from the previous depth of its task (or
     # from first touch), in load steps of at most this depth [m]. None: one step per depth
-    # (the shipped data sets). A deep press solved in one step can settle in another
-    # equilibrium: the nodes that start inside the collider are pushed out sideways. On the
-    # full jelly, one-step presses of 16 mm differ from the 8-step press by 55-79% of |d|.
+    # (the shipped data sets; the solver's own load_steps then applies). A depth solved in
+    # one step can settle in an equilibrium that no press reaches: on the full jelly,
+    # one-step presses of 16 mm differ from the 8-step press by 55-79% of |d|; of the
+    # shipped sets, 7% (jelly), 12% (duck + sphere) and 58% (hand + cube) of the samples
+    # move when pressed (docs/STATUS.md, session 9).
     press_step: float | None = None
 
     def __post_init__(self) -> None:
