@@ -334,3 +334,27 @@ def test_pressed_samples_are_the_equilibrium_of_one_continuous_press(tmp_path):
         assert int(z["press_steps"]) == int(np.ceil((task["depths"][m] - start) / 0.002))
         assert int(z["press_steps"]) >= 2 or m == 1
     assert "press_step" not in datagen._request(scene, COLLIDER, _settings())["settings"]
+
+
+def test_a_deep_one_step_press_settles_where_no_press_goes():
+    """Why press_step exists: on the small jelly at rest, the sphere placed 20 mm deep in one
+    load step settles in another equilibrium (lower energy, |d| off by more than |d|) than
+    the quasi-static press, whose 2-mm and 1-mm steps agree."""
+    from contact_deform.fem.solver import NullSpaceSolver, SolverSettings
+    from contact_deform.field.sampling import place_collider
+
+    scene = build_scene("jelly", "small")
+    sub, col = scene.subspace, scene.colliders[COLLIDER]
+    xs = sub.deform(sub.rest_state())
+    solver = NullSpaceSolver(scene.mesh, scene.material, sub.basis, scene.fixed_nodes,
+                             SolverSettings())
+    R, n, depth = np.eye(3), np.array([0.0, 0.0, 1.0]), 0.02
+    t = place_collider(col, R, np.array([0.006, 0.004, 0.06]), n, depth).t
+    one = solver.solve(xs, col, datagen.press_path(R, t, n, depth, 0.0, None)[0])
+    fine = solver.solve(xs, col, datagen.press_path(R, t, n, depth, 0.0, 0.001))
+    coarse = solver.solve(xs, col, datagen.press_path(R, t, n, depth, 0.0, 0.002))
+    assert one.converged and fine.converged and coarse.converged
+    scale = np.linalg.norm(fine.d)
+    assert np.linalg.norm(coarse.d - fine.d) <= 1e-4 * scale
+    assert np.linalg.norm(one.d - fine.d) >= 0.5 * scale  # measured: 1.40
+    assert one.energy < fine.energy  # energy alone cannot pick the pressed state
