@@ -37,7 +37,7 @@ GEN_jelly_star := --scene jelly --collider star --configurations 5 --locations 1
 # duck + sphere: 120 contact locations on one configuration (a location whose handles saw no
 # training contact is what the held-out samples test; at the same FEM budget, 3 x 40 gave
 # 0.856 held out, 1 x 120 0.802), the shared first-layer block, validation by location
-TRAIN_duck_sphere := --shared-handles --val-by location
+TRAIN_duck_sphere := --shared-handles --val-by location --frame translation
 GEN_duck_sphere := --scene duck --collider sphere --configurations 1 --locations 120 --rotations 1 --depths 2 --jobs 2
 TRAIN_duck_fingertip := --shared-handles --val-by location
 GEN_duck_fingertip := --scene duck --collider fingertip --configurations 3 --locations 40 --rotations 1 --depths 2

@@ -77,15 +77,18 @@ class _Field:
     of the collider origin (|z| <= reach, the checkpoint's meta; u = 0 beyond: "points far
     from every collider carry u = 0"), W cast once to the runtime's dtype."""
 
-    def __init__(self, rt, subspace):
+    def __init__(self, rt, subspace, collider=None, surface_nodes=None):
         self.rt, self.sub = rt, subspace
         self.W = sp.csr_matrix(subspace.weights.astype(rt.dtype))
         self.reach = float(rt.reach) if rt.reach else np.inf
+        self.collider, self.surface_nodes = collider, surface_nodes  # the "contact" frame's
 
     def __call__(self, s):
         q, t = s["q"], np.asarray(s["t"])
-        R = self.rt.field_rotation(np.asarray(s["R"]))  # the field's frame (features.py)
         xs = self.sub.deform(q)
+        surf = xs[self.surface_nodes] if self.rt.frame_from_surface else None
+        # the field's frame (features.py)
+        R = self.rt.field_rotation(np.asarray(s["R"]), t, surf, self.collider)
         z = (xs - t) @ R  # collider frame (Eq. 2)
         live = np.flatnonzero(np.einsum("ij,ij->i", z, z) <= self.reach ** 2)
         u = np.zeros_like(xs)
@@ -129,7 +132,7 @@ class _Zero:
 def method_fn(predictor, subspace):
     """Evaluation function of a baselines.py predictor (FieldPredictor, ObjectSpacePCA, ...)."""
     if hasattr(predictor, "rt"):
-        return _Field(predictor.rt, subspace)
+        return _Field(predictor.rt, subspace, predictor.collider, predictor.surface_nodes)
     if predictor.__class__.__name__ == "SubspaceOnly":
         return _Zero(subspace)
     return _Object(predictor, subspace)
@@ -176,9 +179,13 @@ RECIPE_KEYS = ("shared_handles", "specific_decay", "val_by", "outlier_ratio", "r
 
 
 def model_recipe(meta: dict | None) -> dict:
-    """The RECIPE_KEYS of a checkpoint's recorded training config (absent keys: defaults)."""
+    """The RECIPE_KEYS of a checkpoint's recorded training config (absent keys: defaults),
+    and its field frame as "frame" where the meta names one (features.field_frame)."""
     tc = (meta or {}).get("train_config") or {}
-    return {k: tc[k] for k in RECIPE_KEYS if k in tc}
+    out = {k: tc[k] for k in RECIPE_KEYS if k in tc}
+    if (meta or {}).get("frame"):
+        out["frame"] = meta["frame"]
+    return out
 
 
 def _train_cfg(es: EvalSettings, recipe: dict | None = None):
@@ -199,13 +206,14 @@ def train_contact(samples, scene, fcfg, es: EvalSettings, collider: str,
     from .field.model import FieldRuntime
     from .field.train import train_field
 
+    recipe = dict(recipe or {})
+    frame = recipe.pop("frame", None) or field_frame(scene.colliders[collider])
     tc, _ = _train_cfg(es, recipe)
     fcfg = dataclasses.replace(fcfg, n_handles=scene.subspace.n_handles)
-    frame = field_frame(scene.colliders[collider])
     res = train_field(samples, scene.mesh, scene.subspace, fcfg, tc, frame=frame,
-                      collider_radius=scene.colliders[collider].radius)
+                      collider=scene.colliders[collider])
     meta = {"reach": res.metrics["reach"], "max_displacement": res.metrics["max_displacement"],
-            "frame": frame}
+            **res.metrics["frame_meta"]}
     return FieldRuntime(res.model, meta=meta), res.metrics
 
 
@@ -307,7 +315,7 @@ def _methods(inp: Inputs, es: EvalSettings, log):
         if name == "dense":  # the same network without W(X) (Eq. 3)
             rt, m = train_contact(inp.train, scene, dataclasses.replace(fcfg, sparse=False), es,
                                   inp.collider, inp.recipe)
-            fns[name] = _Field(rt, sub)
+            fns[name] = _Field(rt, sub, scene.colliders[inp.collider], scene.mesh.surface_nodes)
         else:
             model, m = train_object(inp.train, scene, es)
             fns[name] = _Object(model, sub)
@@ -366,7 +374,8 @@ def _network_sizes(inp: Inputs, fcfg, cc: dict, es: EvalSettings, log) -> list[d
         log(f"evaluate: training contact-centric widths {widths}")
         rt, _ = train_contact(inp.train, scene, dataclasses.replace(fcfg, widths=widths), es,
                               inp.collider, inp.recipe)
-        sc = score(_Field(rt, scene.subspace), inp.heldout, scene, col)
+        sc = score(_Field(rt, scene.subspace, col, scene.mesh.surface_nodes),
+                   inp.heldout, scene, col)
         sizes.append({"widths": list(widths), "source": "trained by evaluate.py",
                       **{k: sc[k] for k in keys}})
     return sizes
@@ -387,7 +396,8 @@ def _error_vs_configurations(inp: Inputs, fcfg, es: EvalSettings, log) -> dict |
         log(f"evaluate: {c} training configuration(s), {len(sel)} samples")
         rt, _ = train_contact(sel, scene, fcfg, es, inp.collider, inp.recipe)
         om, _ = train_object(sel, scene, es)
-        for name, fn in (("contact_centric", _Field(rt, scene.subspace)),
+        for name, fn in (("contact_centric", _Field(rt, scene.subspace, col,
+                                                    scene.mesh.surface_nodes)),
                          ("object_space", _Object(om, scene.subspace))):
             evc[name].append(score(fn, inp.heldout, scene, col, False)["relative_error_mean"])
     return evc

@@ -484,3 +484,38 @@ def test_node_weights_are_dense_rows_for_few_handles_and_padded_for_many(monkeyp
     back = np.zeros((3, sc.subspace.n_handles + 1))
     np.add.at(back, (np.arange(3)[:, None], Wi), Wv)
     np.testing.assert_allclose(back[:, :-1], ref, atol=1e-7)
+
+
+@pytest.mark.parametrize("points", ["nodes", "surface"])
+def test_contact_frame_field_is_prepared_in_the_frame_of_the_predicted_surface(points):
+    """A "contact" frame field (features.contact_frame) gets, each substep, the frame built
+    from the subspace surface nodes at the predicted state, whichever face it presses."""
+    import torch
+
+    from contact_deform.field.features import Normalisation, surface_contact_frame
+    from contact_deform.field.model import ContactField, FieldConfig, FieldRuntime
+
+    torch.manual_seed(0)
+    nrm = Normalisation(np.zeros(3), np.full(3, 0.02), np.zeros((8, 12)), np.ones((8, 12)),
+                        np.full(3, 0.002))
+    up = np.array([0.0, 0.0, 1.0])
+    rt = FieldRuntime(ContactField(FieldConfig(8, (8, 8)), nrm), dtype=np.float64,
+                      meta={"frame": "contact", "frame_up": up.tolist(), "reach": 0.04,
+                            "max_displacement": 0.004})
+    seen = []
+    prepare = rt.prepare
+    rt.prepare = lambda F, R, t: (seen.append(np.array(R)), prepare(F, R, t))[1]
+    # into the top face and into the +x face, the sphere turned arbitrarily
+    # (above points where the node grid is symmetric, so e3 is the normal itself), and off them
+    for t, e3, tol in (([0.0, 0.0, 0.076], [0.0, 0.0, -1.0], 1e-9), ([0.056, 0.0, 0.03], [-1.0, 0, 0], 1e-9),
+                       ([0.005, -0.004, 0.076], [0.0, 0.0, -1.0], 0.1)):
+        pose = Pose(axis_angle_to_matrix([0.2, 0.1, 0.4]), t)
+        sim, contact, q = _stage(points, rt, pose, q_noise=0.0 if tol < 1e-3 else 0.001)
+        st = contact.stages[0]
+        nodes = (sim._B_nodes @ q + sim._o_nodes).reshape(-1, 3)
+        ref = surface_contact_frame(sim.scene.colliders["ball"], pose.R, pose.t,
+                                    nodes[sim.scene.mesh.surface_nodes], up)
+        np.testing.assert_allclose(st.Rf, ref, atol=1e-12)
+        np.testing.assert_allclose(seen[-1], ref, atol=1e-12)
+        np.testing.assert_allclose(st.field_R, ref, atol=1e-12)
+        assert st.Rf[:, 2] @ np.array(e3) > 1.0 - tol  # minus the face's outward normal

@@ -218,6 +218,8 @@ def test_fields_trained_for_the_report_follow_the_models_recipe():
     assert tc.shared_handles and tc.val_by == "location" and tc.outlier_ratio == 3.0
     assert tc.epochs == 3 and tc.patience == 2 and tc.lr != 5.0  # the length stays quick
     assert ev.model_recipe({}) == {} and ev.model_recipe(None) == {}
+    # the frame travels with the recipe, not into TrainConfig
+    assert ev.model_recipe({**meta, "frame": "translation"})["frame"] == "translation"
     plain, _ = ev._train_cfg(ev.EvalSettings(), {})
     assert not plain.shared_handles and plain.val_by == "auto"
 

@@ -267,8 +267,8 @@ def test_sphere_field_frame_ignores_the_collider_rotation_and_training_targets_f
     from contact_deform.field.features import field_frame, frame_rotation
     from contact_deform.field.train import TrainConfig, build_data
 
-    assert field_frame(Sphere(0.02)) == "translation"
-    assert field_frame({"shape": "sphere", "radius": 0.02}) == "translation"
+    assert field_frame(Sphere(0.02)) == "contact"
+    assert field_frame({"shape": "sphere", "radius": 0.02}) == "contact"
     assert field_frame(Box(np.full(3, 0.02))) == "collider" and field_frame(None) == "collider"
     with pytest.raises(ValueError):
         frame_rotation(np.eye(3), "object")
@@ -293,6 +293,166 @@ def test_sphere_field_frame_ignores_the_collider_rotation_and_training_targets_f
     np.testing.assert_allclose(data.nodes.r, d[data.nodes.node], atol=1e-15)
     np.testing.assert_allclose(data.nodes.z, (x := sub.deform(q))[data.nodes.node] - t, atol=1e-15)
     np.testing.assert_allclose(data.rel[0], relative_frames(F, np.eye(3), t), atol=1e-15)
+
+
+def _plane_patch(step=0.002, half=0.03):
+    """(k, 3) a square grid of surface points on z = 0, one of them at the origin."""
+    g = np.arange(-half, half + step / 2, step)
+    X, Y = np.meshgrid(g, g)
+    return np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], 1)
+
+
+def test_contact_weights_are_the_penetration_inside_and_vanish_at_the_cutoff():
+    from contact_deform.field.features import CONTACT_CUTOFF, CONTACT_MARGIN, contact_weights
+
+    m = CONTACT_MARGIN
+    assert contact_weights(np.array([-0.012]))[0] == pytest.approx(0.012, rel=1e-4)
+    assert contact_weights(np.array([0.0]))[0] == pytest.approx(m * (np.log(2) - np.log1p(
+        np.exp(-CONTACT_CUTOFF))), rel=1e-12)
+    w = contact_weights(np.array([CONTACT_CUTOFF * m * (1 - 1e-6), CONTACT_CUTOFF * m, 0.05]))
+    assert 0 < w[0] < 1e-3 * 1e-6 * CONTACT_CUTOFF * m and w[1] == 0 and w[2] == 0  # continuous at the cutoff
+    phi = np.linspace(-0.01, 0.012, 2201)
+    w = contact_weights(phi)
+    dw = np.diff(w) / np.diff(phi)
+    assert np.all(dw <= 0) and dw.min() >= -1.0 - 1e-9  # non-increasing, slope within [-1, 0]
+
+
+def test_contact_direction_points_at_the_dent_and_turns_with_the_scene():
+    from contact_deform.colliders import Sphere
+    from contact_deform.field.features import (CONTACT_CUTOFF, CONTACT_MARGIN, contact_direction,
+                                               surface_contact_frame)
+
+    pts = _plane_patch()
+    col = Sphere(0.02)
+    t = np.array([0.0, 0.0, 0.02 - 0.006])  # 6 mm into the plane, above a grid point
+    phi, _ = col.sdf(pts - t)
+    e3 = contact_direction(pts, phi, t)
+    np.testing.assert_allclose(e3, [0.0, 0.0, -1.0], atol=1e-12)  # the plane's inward normal
+    # before touch (2 mm clear): still the nearest points' side; beyond the cutoff: none
+    t2 = np.array([0.003, -0.001, 0.022])
+    np.testing.assert_allclose(contact_direction(pts, col.sdf(pts - t2)[0], t2),
+                               [0.0, 0.0, -1.0], atol=0.02)
+    t3 = np.array([0.0, 0.0, 0.02 + CONTACT_CUTOFF * CONTACT_MARGIN + 1e-4])
+    assert contact_direction(pts, col.sdf(pts - t3)[0], t3) is None
+    assert contact_direction(pts[:0], np.zeros(0), t) is None
+    # the whole scene turned and moved: the direction turns with it
+    Q, c = pose(4)
+    e3q = contact_direction(pts @ Q.T + c, phi, Q @ t + c)
+    np.testing.assert_allclose(e3q, Q @ e3, atol=1e-12)
+    # the same through the collider's SDF (surface_contact_frame's e3)
+    Rf = surface_contact_frame(col, Q, Q @ t + c, pts @ Q.T + c, np.array([0.0, 0.0, 1.0]))
+    np.testing.assert_allclose(Rf[:, 2], Q @ e3, atol=1e-12)
+
+
+def test_contact_frame_is_a_rotation_onto_e3_with_up_as_one_axis_on_every_side():
+    from contact_deform.field.features import contact_frame
+
+    rng = np.random.default_rng(5)
+    up = np.array([0.0, 0.0, 1.0])
+    for e3 in rng.normal(size=(200, 3)):
+        e3 /= np.linalg.norm(e3)
+        R = contact_frame(e3, up)
+        np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+        assert np.linalg.det(R) == pytest.approx(1.0, abs=1e-12)
+        np.testing.assert_allclose(R[:, 2], e3, atol=1e-12)
+        c = abs(e3 @ up)
+        if c <= 0.8:  # the sides: e1 is up projected onto the contact plane
+            p = up - e3 * (e3 @ up)
+            np.testing.assert_allclose(R[:, 0], p / np.linalg.norm(p), atol=1e-12)
+        elif c >= 0.95:  # the top and bottom: the world x projected
+            p = np.array([1.0, 0, 0]) - e3 * e3[0]
+            np.testing.assert_allclose(R[:, 0], p / np.linalg.norm(p), atol=1e-12)
+    # a press on any side of an upright object: "up" is the frame's e1 itself
+    for a in np.linspace(0, 2 * np.pi, 13):
+        e3 = np.array([np.cos(a), np.sin(a), 0.0])
+        np.testing.assert_allclose(contact_frame(e3, up).T @ up, [1.0, 0, 0], atol=1e-12)
+    # continuous across the blend band along a path where the projections never cancel: e1
+    # turns by 90 degrees about e3 while e3 tilts by 19 degrees (a rate of about 10; a jump
+    # would show as ~1 / step)
+    th = np.linspace(0, np.pi / 2, 2001)
+    Rs = [contact_frame(np.array([0.0, np.sin(x), -np.cos(x)]), up) for x in th]
+    steps = np.array([np.abs(B - A).max() for A, B in zip(Rs, Rs[1:])]) / (th[1] - th[0])
+    assert steps.max() < 12
+    # another up axis; None: a press from above (e3 = -up)
+    up2 = np.array([1.0, 2.0, 2.0]) / 3
+    np.testing.assert_allclose(contact_frame(None, up2)[:, 2], -up2, atol=1e-12)
+    e3 = np.cross(up2, [0.0, 0, 1])
+    e3 /= np.linalg.norm(e3)
+    np.testing.assert_allclose(contact_frame(e3, up2)[:, 0], up2, atol=1e-12)
+
+
+def test_contact_frame_field_runtime_checks_its_meta_and_builds_the_frame(tmp_path):
+    from contact_deform.colliders import Sphere
+    from contact_deform.field.features import surface_contact_frame
+
+    mesh, sub = toy_subspace()
+    m = random_field(sub.n_handles, True)
+    with pytest.raises(ValueError, match="frame_up"):
+        FieldRuntime(m, meta={"frame": "contact", "frame_up": [0.0, 0.0, -2.0]})
+    with pytest.raises(ValueError, match="frame_margin"):
+        FieldRuntime(m, meta={"frame": "contact", "frame_margin": -1e-3})
+    with pytest.raises(ValueError, match="frame must be one of"):
+        FieldRuntime(m, meta={"frame": "object"})
+    save_checkpoint(tmp_path / "c.pt", m, m.config, m.normalisation(),
+                    {**_meta(), "frame": "contact", "frame_up": [0.0, 1.0]})
+    with pytest.raises(CheckpointError, match="c.pt.*frame_up"):
+        load_field(tmp_path / "c.pt")
+    up = [0.0, 0.0, 1.0]
+    rt = FieldRuntime(m, dtype=np.float64, meta={"frame": "contact", "frame_up": up})
+    assert rt.frame_from_surface and not FieldRuntime(m, meta={}).frame_from_surface
+    col = Sphere(0.03)
+    q = sub.rest_state()
+    xs = sub.deform(q)
+    surf = xs[mesh.surface_nodes]
+    t = np.array([0.1, 0.05, 0.1 + 0.03 - 0.01])  # into the top face
+    (R1, _), (R2, _) = pose(1), pose(2)
+    Rf = rt.field_rotation(R1, t, surf, col)
+    np.testing.assert_allclose(Rf, surface_contact_frame(col, R1, t, surf, up), atol=0)
+    np.testing.assert_allclose(Rf[:, 2], [0.0, 0.0, -1.0], atol=1e-9)  # the grid is symmetric
+    F, W = sub.frames(q), sub.weights
+    u1 = rt.displacement(xs, W, F, R1, t, surf, col)
+    np.testing.assert_allclose(u1, rt.displacement(xs, W, F, R2, t, surf, col), atol=1e-15)
+    rt.prepare(F, Rf, t)  # u = R_f r((x - t) R_f)
+    np.testing.assert_allclose(u1, rt.evaluate((xs - t) @ Rf, W)[0] @ Rf.T, atol=1e-15)
+
+
+def test_contact_frame_training_targets_are_turned_into_each_samples_frame():
+    from contact_deform.colliders import Sphere
+    from contact_deform.field.features import CONTACT_MARGIN, UP, surface_contact_frame
+    from contact_deform.field.train import TrainConfig, build_data
+
+    mesh, sub = toy_subspace()
+    col = Sphere(0.03)
+    q = sub.rest_state()
+    xs = sub.deform(q)
+    rng = np.random.default_rng(6)
+    smps, ts = [], [np.array([0.1, 0.05, 0.12]), np.array([0.22, 0.05, 0.05])]  # top, +x side
+    for i, t in enumerate(ts):
+        R = pose(i + 1)[0]
+        d = rng.normal(size=(mesh.n_nodes, 3)) * 1e-3
+        smps.append({"r": d @ R, "d": d, "q": q, "R": R, "t": t, "config_index": 0,
+                     "contact_node": i})
+    data = build_data(smps, mesh, sub, TrainConfig(far_fraction=1.0), frame="contact", collider=col)
+    surf = xs[mesh.surface_nodes]
+    Rfs = [surface_contact_frame(col, np.eye(3), t, surf) for t in ts]
+    np.testing.assert_allclose(Rfs[0], np.diag([1.0, -1.0, -1.0]), atol=1e-9)  # from the top
+    np.testing.assert_allclose(Rfs[1], [[0, 0, -1.0], [0, 1.0, 0], [1.0, 0, 0]], atol=1e-9)  # +x
+    assert data.frame_meta == {"frame": "contact", "frame_up": list(UP), "frame_margin": CONTACT_MARGIN}
+    for i, (smp, t) in enumerate(zip(smps, ts)):
+        Rf = surface_contact_frame(col, smp["R"], t, surf)
+        np.testing.assert_allclose(Rf, Rfs[i], atol=1e-12)  # the collider's rotation: no part
+        k = data.nodes.sid == i
+        nd = data.nodes.node[k]
+        np.testing.assert_allclose(data.nodes.z[k], (xs[nd] - t) @ Rf, atol=1e-14)
+        np.testing.assert_allclose(data.nodes.r[k], smp["d"][nd] @ Rf, atol=1e-14)
+        np.testing.assert_allclose(data.rel[i], relative_frames(sub.frames(q), Rf, t), atol=1e-14)
+    with pytest.raises(DataError, match="needs the collider"):
+        build_data(smps, mesh, sub, TrainConfig(), frame="contact")
+    with pytest.raises(DataError, match="frame must be one of"):
+        build_data(smps, mesh, sub, TrainConfig(), frame="object")
+    far = {**smps[0], "t": np.array([0.1, 0.05, 0.5]), "index": 7}
+    with pytest.raises(DataError, match="sample 7: no surface node"):
+        build_data([far], mesh, sub, TrainConfig(), frame="contact", collider=col)
 
 
 def test_reach_holds_the_stated_share_of_each_samples_energy():

@@ -232,6 +232,15 @@ def test_cli_trains_from_a_sample_directory_and_records_the_command(tmp_path, mo
     meta = load_field(tmp_path / "e.pt", scene).meta
     assert meta["train_config"]["reach_from"] == "energy"
     assert meta["reach"] == meta["metrics"]["reach_energy_radius"]
+    # the field's frame: auto ("collider" where the meta names no sphere), or as asked
+    assert meta["frame"] == "collider"
+    assert main(["--data", str(data), "--out", str(tmp_path / "t.pt"), "--epochs", "1",
+                 "--frame", "translation", "--no-progress"]) == 0
+    assert load_field(tmp_path / "t.pt", scene).frame == "translation"
+    assert main(["--data", str(data), "--out", str(tmp_path / "c.pt"), "--epochs", "1",
+                 "--frame", "contact", "--no-progress"]) == 0
+    rc = load_field(tmp_path / "c.pt", scene)
+    assert rc.frame == "contact" and rc.meta["frame_up"] == [0.0, 0.0, 1.0]
     scene.digest = lambda: "beef"  # the scene changed since the samples were made
     assert main(["--data", str(data), "--out", str(tmp_path / "x.pt"), "--no-progress"]) == 2
     assert not (tmp_path / "x.pt").exists()

@@ -3,6 +3,7 @@
     contact-deform-train --data DIR --out MODEL.pt [--config config/train.yaml]
         [--method contact_centric|dense|object_space] [--epochs N] [--width W]
         [--configurations N] [--device cpu|cuda|auto] [--seed S]
+        [--frame auto|collider|translation|contact]
 
 The exact command is stored in the checkpoint (meta.command) and in MODEL.pt.cmd.txt;
 the metrics in MODEL.pt.json.
@@ -24,6 +25,7 @@ from ..errors import ContactDeformError, DataError
 from ..field.baselines import ObjectSpaceConfig, train_object_space
 from ..field.checkpoint import save_checkpoint
 from ..field.data import SampleSet
+from ..field.features import FRAMES
 from ..field.model import FieldConfig
 from ..field.train import REACH_FROM, VAL_BY, TrainConfig, train_field
 
@@ -52,6 +54,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--reach-from", choices=REACH_FROM,
                    help="where the field's reach comes from: the targets' energy radius, or "
                         "the validation error (TrainConfig.reach_from; default: config, validation)")
+    p.add_argument("--frame", choices=("auto",) + FRAMES, default="auto",
+                   help="the field's frame (auto: 'contact' for a sphere, else 'collider'; "
+                        "features.field_frame)")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
 
@@ -121,11 +126,11 @@ def main(argv=None) -> int:
             model.save(out, ck_meta)
         else:
             fcfg = dataclasses.replace(fcfg, n_handles=scene.subspace.n_handles)
-            frame = field_frame(meta.get("collider_params"))
+            frame = args.frame if args.frame != "auto" else field_frame(meta.get("collider_params"))
             res = train_field(chosen, scene.mesh, scene.subspace, fcfg, tcfg, frame=frame,
-                              collider_radius=scene.colliders[meta["collider"]].radius)
+                              collider=scene.colliders[meta["collider"]])
             metrics = res.metrics
-            ck_meta.update(metrics=metrics, reach=metrics["reach"], frame=frame,
+            ck_meta.update(metrics=metrics, reach=metrics["reach"], **metrics["frame_meta"],
                            max_displacement=metrics["max_displacement"],
                            history=[{k: v for k, v in h.items()} for h in res.history[-5:]])
             save_checkpoint(out, res.model, res.model.config, res.normalisation, ck_meta)

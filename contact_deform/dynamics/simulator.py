@@ -134,6 +134,7 @@ class Simulator:
         # (n,) the tet nodes some render point is embedded in: a tet-node field's displacement
         # reaches the output and the contact rows only through these (the rest of the
         # interior needs no evaluation: 7% of the hand's nodes, 32% of the duck's)
+        self._surf_nodes = scene.mesh.surface_nodes  # the "contact" frames' points
         self._emb_nodes = np.zeros(scene.mesh.n_nodes + 1, bool)
         self._emb_nodes[self._emb_idx[self._emb_w != 0]] = True
         self._emb_nodes = self._emb_nodes[:-1]
@@ -430,7 +431,7 @@ class Simulator:
                 node_idx = np.arange(len(nodes))
             if fld is not None and frames is None:
                 frames = self.subspace.frames(self.q)
-            st = self._stage(name, fld, pose, reach, idx, frames)
+            st = self._stage(name, fld, pose, reach, idx, frames, nodes)
             st.fidx = fidx
             if fld is not None and on_nodes:  # field at the nodes, carried by E (k, n)
                 st.nodes, st.xn = node_idx, nodes[node_idx]
@@ -459,15 +460,20 @@ class Simulator:
                               col_max=self._col_max)
 
     def _stage(self, name: str, fld, pose: Pose, reach: float, cand: np.ndarray,
-               frames) -> ColliderStage:
-        """The ColliderStage of collider ``name`` (its field prepared for this substep)."""
+               frames, nodes: np.ndarray) -> ColliderStage:
+        """The ColliderStage of collider ``name`` (its field prepared for this substep).
+        nodes: (>= n, 3) the tet nodes at this substep's predicted state."""
         col = self.scene.colliders[name]
         st = ColliderStage(name, col, pose, fld, reach, self._limit(fld), cand)
         if fld is not None:
-            # the field's frame: the collider's (Eq. 2) or, for a rotation-free collider
-            # trained in the "translation" frame, the world axes (features.frame_rotation)
+            # the field's frame: the collider's (Eq. 2), the world axes ("translation"), or
+            # the "contact" frame from x_s's surface nodes near the collider at the predicted
+            # state, held for the substep (features.contact_frame)
             fr = getattr(fld, "field_rotation", None)
-            st.Rf = np.asarray(fr(pose.R), float) if callable(fr) else pose.R
+            if getattr(fld, "frame_from_surface", False):
+                st.Rf = np.asarray(fr(pose.R, pose.t, nodes[self._surf_nodes], col))
+            else:
+                st.Rf = np.asarray(fr(pose.R), float) if callable(fr) else pose.R
             fld.prepare(frames, st.Rf, pose.t)
         return st
 
@@ -527,7 +533,7 @@ class Simulator:
                     fld = None  # clear of the object: no field this substep (not evaluated)
             if fld is not None and frames is None:
                 frames = self.subspace.frames(self.q)
-            st = self._stage(name, fld, pose, reach, np.zeros(0, np.int64), frames)
+            st = self._stage(name, fld, pose, reach, np.zeros(0, np.int64), frames, nodes)
             if cfg.contact_margin > 0:  # the contact rows: within margin + this substep's sweep
                 st.margin = min(cfg.reach_margin, cfg.contact_margin + self._sweep.get(name, 0.0))
             if fld is not None:

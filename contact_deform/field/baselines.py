@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from ..errors import CheckpointError, DataError
-from .checkpoint import check_scene, field_from_blob, read_checkpoint, save_checkpoint
+from .checkpoint import check_scene, field_from_blob, read_checkpoint, runtime_from, save_checkpoint
 from .model import FieldRuntime
 from .train import TrainConfig, resolve_device, split_groups
 
@@ -39,14 +39,22 @@ class SubspaceOnly:
 class FieldPredictor:
     """A contact field at all tet nodes of the scene's subspace."""
 
-    def __init__(self, runtime: FieldRuntime, subspace, name: str | None = None):
+    def __init__(self, runtime: FieldRuntime, subspace, name: str | None = None,
+                 collider=None, surface_nodes=None):
+        """collider, surface_nodes (the tet mesh's surface node indices): what a "contact"
+        frame field's frame is built from (FieldRuntime.field_rotation)."""
         self.rt, self.subspace = runtime, subspace
         self.name = name or ("contact_centric" if runtime.config.sparse else "dense")
+        self.collider, self.surface_nodes = collider, surface_nodes
+        if runtime.frame_from_surface and (collider is None or surface_nodes is None):
+            raise ValueError("a 'contact' frame field needs its collider and the surface nodes")
 
     def predict(self, sample: dict) -> np.ndarray:
         q, R, t = sample["q"], np.asarray(sample["R"]), np.asarray(sample["t"])
-        return self.rt.displacement(self.subspace.deform(q), self.subspace.weights,
-                                    self.subspace.frames(q), R, t)
+        xs = self.subspace.deform(q)
+        surf = xs[self.surface_nodes] if self.rt.frame_from_surface else None
+        return self.rt.displacement(xs, self.subspace.weights, self.subspace.frames(q), R, t,
+                                    surf, self.collider)
 
 
 def object_features(subspace, q: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -181,8 +189,15 @@ def load_predictor(path, scene):
     blob = read_checkpoint(path)
     check_scene(blob, scene, path)
     if blob["kind"] == "contact_field":
-        rt = FieldRuntime(field_from_blob(blob, path), meta=blob["meta"])
-        return FieldPredictor(rt, scene.subspace, blob["meta"].get("method"))
+        rt = runtime_from(field_from_blob(blob, path), blob["meta"], path, np.float32)
+        col, surf = None, None
+        if rt.frame_from_surface:  # its frame is built from the collider and x_s's surface
+            col = getattr(scene, "colliders", {}).get(blob["meta"].get("collider"))
+            if col is None:
+                raise CheckpointError(f"{path}: a 'contact' frame field needs its scene's "
+                                      f"collider {blob['meta'].get('collider')!r}")
+            surf = scene.mesh.surface_nodes
+        return FieldPredictor(rt, scene.subspace, blob["meta"].get("method"), col, surf)
     try:
         c = blob["config"]
         config = ObjectSpaceConfig(int(c["n_components"]), tuple(c["widths"]),

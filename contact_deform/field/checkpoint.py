@@ -136,4 +136,13 @@ def load_model(path: str | Path, scene=None) -> tuple[ContactField, dict]:
 def load_field(path: str | Path, scene=None, dtype=np.float32) -> FieldRuntime:
     """A FieldRuntime for the checkpoint at ``path``; refuses another scene's checkpoint."""
     model, meta = load_model(path, scene)
-    return FieldRuntime(model, dtype=dtype, meta=meta)
+    return runtime_from(model, meta, path, dtype)
+
+
+def runtime_from(model: ContactField, meta: dict, path, dtype=np.float32) -> FieldRuntime:
+    """FieldRuntime(model, dtype, meta); a meta it cannot use (its frame) is a CheckpointError
+    naming the file."""
+    try:
+        return FieldRuntime(model, dtype=dtype, meta=meta)
+    except ValueError as e:
+        raise CheckpointError(f"{path}: {e}") from None

@@ -12,31 +12,119 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry import Pose
 
-FRAMES = ("collider", "translation")
+
+FRAMES = ("collider", "translation", "contact")
+FRAME_KEYS = ("frame", "frame_up", "frame_margin")  # the checkpoint meta of a field's frame
+UP = (0.0, 0.0, 1.0)  # the scenes' up axis (world z): the "contact" frame's e1 reference
+CONTACT_MARGIN = 1e-3  # [m] default softness of the "contact" frame's weights
+CONTACT_CUTOFF = 8.0  # the weights reach zero at phi = CONTACT_CUTOFF x margin
 
 
 def field_frame(collider) -> str:
-    """The frame a collider's field is parameterised in: "collider" (the paper's T_c, Eq. 2),
-    or "translation" (the collider's origin with the world axes) for a collider whose shape
-    no rotation changes (a sphere). Its field then cannot depend on the collider's
-    orientation, so training needs one rotation and no run-time orientation is unseen
-    (our choice: model only what the scene needs). collider: a Collider, its ``params()``
-    (a sample set's meta "collider_params"), or None ("collider")."""
+    """The frame a collider's field is parameterised in by default: "collider" (the paper's
+    T_c, Eq. 2) or, for a collider whose shape no rotation changes (a sphere), "contact".
+    The sphere's own axes carry nothing then, so its field cannot depend on the collider's
+    orientation: training needs one rotation and no run-time orientation is unseen (our
+    choice: model only what the scene needs). The "contact" frame (``contact_frame``) turns
+    with the contact instead, so that a dent on any face of the object is one pattern in
+    the field's frame. "translation" (the collider's origin with the world axes) is the
+    frame of fields trained before "contact" existed. collider: a Collider, its
+    ``params()`` (a sample set's meta "collider_params"), or None ("collider")."""
     if collider is None:
         return "collider"
     shape = collider.get("shape") if isinstance(collider, dict) else \
         collider.params().get("shape")
-    return "translation" if shape == "sphere" else "collider"
+    return "contact" if shape == "sphere" else "collider"
 
 
 def frame_rotation(R: np.ndarray, frame: str) -> np.ndarray:
-    """The field frame's rotation for a collider rotation R (identity in "translation")."""
+    """The field frame's rotation for a collider rotation R ("collider": R, "translation":
+    the identity). A "contact" frame depends on the object's surface: ``contact_frame``."""
     if frame == "collider":
         return np.asarray(R, np.float64)
     if frame == "translation":
         return np.eye(3)
+    if frame == "contact":
+        raise ValueError("the 'contact' frame depends on the surface: use contact_frame")
     raise ValueError(f"field frame must be one of {FRAMES}, found {frame!r}")
+
+
+def contact_weights(phi: np.ndarray, margin: float = CONTACT_MARGIN) -> np.ndarray:
+    """(m,) the "contact" frame's weight of surface points at signed distances phi [m]:
+    margin softplus(-phi / margin), shifted to reach zero at phi = CONTACT_CUTOFF margin.
+    Deep inside the collider it is the penetration -phi; just outside it decays like
+    exp(-phi / margin), so the weights stay defined (and smooth) before first touch."""
+    a = -np.asarray(phi, np.float64) / margin
+    w = np.logaddexp(0.0, a) - np.logaddexp(0.0, -CONTACT_CUTOFF)
+    return margin * np.maximum(w, 0.0)
+
+
+def contact_direction(points: np.ndarray, phi: np.ndarray, t: np.ndarray,
+                      margin: float = CONTACT_MARGIN) -> np.ndarray | None:
+    """(3,) unit vector from the collider origin t to the ``contact_weights``-weighted centroid
+    of the object's surface points (k, 3) at signed distances phi (k,), or None where no
+    point is within the cutoff (or the centroid sits at t)."""
+    if len(phi) == 0:
+        return None
+    w = contact_weights(phi, margin)
+    sw = float(w.sum())
+    if not sw > 0.0:
+        return None
+    v = (w @ np.asarray(points, np.float64)) / sw - np.asarray(t, np.float64)
+    nv = float(np.linalg.norm(v))
+    return v / nv if nv > 1e-12 else None
+
+
+def _smoothstep(x: float, zero: float, one: float) -> float:
+    u = min(max((x - zero) / (one - zero), 0.0), 1.0)
+    return u * u * (3.0 - 2.0 * u)
+
+
+def contact_frame(e3: np.ndarray | None, up=UP) -> np.ndarray:
+    """(3,3) the "contact" frame's rotation R_f, columns e1 e2 e3: e3 the contact direction
+    (``contact_direction``; None: -up, a press from above), e1 the object's ``up`` axis
+    projected onto the plane normal to e3, so that "up" is one direction of the field's
+    frame on every side of the object, e2 = e3 x e1. Where e3 nears +-up (a press on the
+    top), up's projection vanishes: e1 blends (smoothly, over |e3.up| from 0.8 to 0.95)
+    into the projection of the world axis most normal to up. The frame is smooth in e3
+    except at isolated directions inside those bands, where the two projections cancel
+    (every tangent frame on the sphere of directions has such points).
+
+    Not in the paper, which parameterises the field in the collider frame T_c (Eq. 2): for a
+    sphere T_c's axes are arbitrary, and this frame is ours (measured on the jelly: held-out
+    error 0.771 in world axes, 0.731 in this frame; docs/STATUS.md)."""
+    up = np.asarray(up, np.float64)
+    up = up / np.linalg.norm(up)
+    e3 = -up if e3 is None else np.asarray(e3, np.float64) / np.linalg.norm(e3)
+    h = np.eye(3)[int(np.argmin(np.abs(up)))]
+    h = h - up * (h @ up)
+    h /= np.linalg.norm(h)
+    g = _smoothstep(abs(float(e3 @ up)), 0.95, 0.8)
+    ref = g * (up - e3 * (e3 @ up)) + (1.0 - g) * (h - e3 * (e3 @ h))
+    n = float(np.linalg.norm(ref))
+    if n < 1e-9:  # the one direction where the projections cancel: any normal to e3
+        ref = np.cross(e3, h if abs(e3 @ h) < 0.9 else up)
+        n = float(np.linalg.norm(ref))
+    e1 = ref / n
+    return np.stack([e1, np.cross(e3, e1), e3], axis=1)
+
+
+def surface_contact_frame(collider, R: np.ndarray, t: np.ndarray, points: np.ndarray,
+                          up=UP, margin: float = CONTACT_MARGIN) -> np.ndarray:
+    """The "contact" frame R_f of ``collider`` at pose (R, t) against the object's surface
+    nodes ``points`` (k, 3) world (x_s's surface: the frame sees the subspace state only, as
+    the field's inputs do, Eq. 2-3). Only the points within the collider's bounding radius
+    plus the weights' cutoff of t can carry weight (phi >= |x - t| - radius); the SDF is
+    evaluated at those alone."""
+    pts = np.asarray(points, np.float64)
+    t = np.asarray(t, np.float64)
+    d = pts - t
+    rc = float(collider.radius) + CONTACT_CUTOFF * margin
+    pts = pts[np.einsum("ij,ij->i", d, d) < rc * rc]
+    phi = collider.sdf_world(Pose(np.asarray(R, np.float64), t), pts)[0] if len(pts) else np.zeros(0)
+    return contact_frame(contact_direction(pts, phi, t, margin), up)
 
 
 def collider_points(x: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -25,7 +25,8 @@ import torch
 from torch import nn
 
 from ..errors import ConfigError
-from .features import Normalisation, frame_rotation, relative_frames, relative_frames_grad
+from .features import (CONTACT_MARGIN, FRAMES, UP, Normalisation, contact_frame, frame_rotation,
+                       relative_frames, relative_frames_grad, surface_contact_frame)
 
 FRAME = 1  # subspace handle kind with 12 dofs (point handles: 3); see subspace/base.py
 
@@ -212,6 +213,15 @@ class FieldRuntime:
         self.reach = meta.get("reach")  # |z| beyond which training targets were ~0 [m]
         self.max_displacement = meta.get("max_displacement")  # largest training |r| [m]
         self.frame = meta.get("frame", "collider")  # features.field_frame: its rotation
+        if self.frame not in FRAMES:
+            raise ValueError(f"field frame must be one of {FRAMES}, found {self.frame!r}")
+        # "contact": the up axis and weight margin of its frames (features.contact_frame)
+        self.frame_up = np.asarray(meta.get("frame_up", UP), np.float64).reshape(-1)
+        self.frame_margin = float(meta.get("frame_margin") or CONTACT_MARGIN)
+        if self.frame_up.shape != (3,) or not abs(float(np.linalg.norm(self.frame_up)) - 1.0) < 1e-6:
+            raise ValueError(f"frame_up must be a unit vector (3,), found {meta.get('frame_up')!r}")
+        if not self.frame_margin > 0:
+            raise ValueError(f"frame_margin must be > 0 [m], found {meta.get('frame_margin')!r}")
         self.dtype = dtype
         nrm = model.normalisation()
         g = {k: v.detach().cpu().double().numpy() for k, v in model.state_dict().items()}
@@ -235,11 +245,24 @@ class FieldRuntime:
     def n_handles(self) -> int:
         return self.config.n_handles
 
-    def field_rotation(self, R: np.ndarray) -> np.ndarray:
-        """The rotation of the frame this field is parameterised in, for collider rotation R:
-        R itself ("collider", Eq. 2), or the identity ("translation": a sphere's field, see
-        features.field_frame). Callers build z and u with it (z = (x - t) R_f, u = r R_f^T)."""
-        return frame_rotation(R, self.frame)
+    @property
+    def frame_from_surface(self) -> bool:
+        """Whether ``field_rotation`` needs the object's surface (the "contact" frame)."""
+        return self.frame == "contact"
+
+    def field_rotation(self, R: np.ndarray, t=None, surface=None, collider=None) -> np.ndarray:
+        """The rotation R_f of the frame this field is parameterised in, for collider pose
+        (R, t): R itself ("collider", Eq. 2), the identity ("translation"), or the "contact"
+        frame (``features.surface_contact_frame``) of ``collider`` against ``surface``, the
+        (k, 3) world surface nodes of x_s near it (none: the frame of a press from above). Callers
+        build z and u with it (z = (x - t) R_f, u = r R_f^T) and hold it for the substep:
+        the field's derivatives (drdz, grad_q, vjp) take R_f as given (a lagged frame, like
+        a lagged contact normal)."""
+        if self.frame != "contact":
+            return frame_rotation(R, self.frame)
+        if surface is None or collider is None or t is None:
+            return contact_frame(None, self.frame_up)
+        return surface_contact_frame(collider, R, t, surface, self.frame_up, self.frame_margin)
 
     # ---- per frame ---------------------------------------------------------------------
     def prepare(self, F: np.ndarray, R: np.ndarray, t: np.ndarray) -> None:
@@ -381,10 +404,10 @@ class FieldRuntime:
 
     # ---- convenience -------------------------------------------------------------------
     def displacement(self, x_s: np.ndarray, W, F: np.ndarray, R: np.ndarray,
-                     t: np.ndarray) -> np.ndarray:
-        """(k,3) world displacement u = R r(R^T (x_s - t)) for world points x_s (k,3)
-        (R: the field's frame, ``field_rotation``)."""
-        R = self.field_rotation(R)
+                     t: np.ndarray, surface=None, collider=None) -> np.ndarray:
+        """(k,3) world displacement u = R_f r(R_f^T (x_s - t)) for world points x_s (k,3)
+        (R_f: the field's frame, ``field_rotation(R, t, surface, collider)``)."""
+        R = self.field_rotation(R, t, surface, collider)
         self.prepare(F, R, t)
         r, _ = self.evaluate((x_s - t) @ R, W)
         return r @ np.asarray(R).T

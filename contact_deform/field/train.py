@@ -18,7 +18,9 @@ import numpy as np
 import torch
 
 from ..errors import DataError
-from .features import Normalisation, frame_rotation, relative_frames
+from ..geometry import Pose
+from .features import (CONTACT_CUTOFF, CONTACT_MARGIN, FRAMES, UP, Normalisation,
+                       contact_direction, contact_frame, frame_rotation, relative_frames)
 from .model import ContactField, FieldConfig
 
 
@@ -117,6 +119,7 @@ class FieldData:
     max_displacement: float = 0.0  # largest target |r| [m]
     n_samples: int = 0
     sample_weight: np.ndarray | None = None  # (S,) loss weight per sample, mean 1
+    frame_meta: dict = field(default_factory=dict)  # features.FRAME_KEYS for the checkpoint
 
 
 def energy_radius(dist: np.ndarray, energy: np.ndarray, share: float) -> float:
@@ -129,12 +132,22 @@ def energy_radius(dist: np.ndarray, energy: np.ndarray, share: float) -> float:
     return float(dist[o][min(k, len(o) - 1)])
 
 
-def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider") -> FieldData:
+def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider",
+               collider=None) -> FieldData:
     """Targets and inputs for every sample; far-from-contact points subsampled (kept in part
-    so the field learns zero there). frame: features.field_frame of the collider ("translation":
-    the stored collider-frame targets are turned back to world axes, R = I)."""
+    so the field learns zero there). frame: features.field_frame of the collider (other than
+    "collider", the stored collider-frame targets r = R^T d are turned into the field's frame,
+    r_f = R_f^T d: "translation" R_f = I; "contact" R_f from x_s's surface nodes and the
+    collider, ``collider`` required: ``contact_frames``)."""
     if cfg.val_by not in VAL_BY:  # before any work
         raise DataError(f"TrainConfig.val_by must be one of {VAL_BY}, found {cfg.val_by!r}")
+    if frame not in FRAMES:
+        raise DataError(f"field frame must be one of {FRAMES}, found {frame!r}")
+    frames_f = None
+    if frame == "contact":
+        if collider is None:
+            raise DataError("the 'contact' field frame needs the collider (build_data collider=)")
+        frames_f = contact_frames(samples, mesh, subspace, collider)
     rng = np.random.default_rng(cfg.seed)
     edges = surface_edges(mesh.faces)
     n = mesh.n_nodes
@@ -146,7 +159,7 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
         if r.shape != (n, 3):
             raise DataError(f"sample {int(smp.get('index', s))}: r is {r.shape}, mesh has {n} nodes")
         q, R, t = smp["q"], np.asarray(smp["R"], np.float64), np.asarray(smp["t"], np.float64)
-        Rf = frame_rotation(R, frame)
+        Rf = frames_f[s] if frames_f is not None else frame_rotation(R, frame)
         if Rf is not R:  # targets r = R^T d -> Rf^T d
             r = (r @ R.T) @ Rf
             R = Rf
@@ -186,7 +199,29 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
     floor = (cfg.weight_floor * float(np.median(np.sqrt(msq)))) ** 2
     sw = 1.0 / np.maximum(msq, floor) if cfg.relative_weighting else np.ones(len(msq))
     return FieldData(np.stack(rels), W, cat(nd), cat(ea), cat(eb), groups,
-                     float(max(reach_z) if reach_z else 0.0), rmax, len(rels), sw / sw.mean())
+                     float(max(reach_z) if reach_z else 0.0), rmax, len(rels), sw / sw.mean(),
+                     frame_meta={"frame": frame} if frames_f is None else
+                     {"frame": frame, "frame_up": list(UP), "frame_margin": CONTACT_MARGIN})
+
+
+def contact_frames(samples, mesh, subspace, collider, margin: float = CONTACT_MARGIN,
+                   up=UP) -> np.ndarray:
+    """(S, 3, 3) the samples' "contact" frame rotations: each sample's contact direction from
+    x_s(q)'s surface nodes (``features.contact_direction``), its frame about ``up``
+    (``features.contact_frame``), as the run time builds it (``FieldRuntime.field_rotation``)."""
+    sn = mesh.surface_nodes
+    out = []
+    for s, smp in enumerate(samples):
+        q, R, t = smp["q"], np.asarray(smp["R"], np.float64), np.asarray(smp["t"], np.float64)
+        xs = subspace.deform(q)[sn]
+        phi = collider.sdf_world(Pose(R, t), xs)[0]
+        e3 = contact_direction(xs, phi, t, margin)
+        if e3 is None:
+            raise DataError(f"sample {int(smp.get('index', s))}: no surface node within "
+                            f"{CONTACT_CUTOFF * margin * 1e3:.0f} mm of the collider, "
+                            "no contact frame")
+        out.append(contact_frame(e3, up))
+    return np.stack(out)
 
 
 def split_groups(groups: np.ndarray, fraction: float, seed: int) -> np.ndarray:
@@ -326,10 +361,15 @@ REACH_FROM = ("energy", "validation")  # TrainConfig.reach_from
 
 
 def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainConfig,
-                log=None, frame: str = "collider", collider_radius: float = 0.0) -> TrainResult:
+                log=None, frame: str = "collider", collider_radius: float = 0.0,
+                collider=None) -> TrainResult:
     """Train a contact field on ``samples`` (a SampleSet or any sequence of sample dicts).
     collider_radius: the collider's bounding radius about its origin [m], the least reach
-    ``reach_from: validation`` may choose (with ``reach_floor_margin``)."""
+    ``reach_from: validation`` may choose (with ``reach_floor_margin``); collider: the
+    Collider (its radius is taken from it when given), needed by the "contact" frame.
+    metrics["frame_meta"] holds the frame's checkpoint meta (features.FRAME_KEYS)."""
+    if collider is not None:
+        collider_radius = max(collider_radius, float(collider.radius))
     if cfg.reach_from not in REACH_FROM:
         raise DataError(f"TrainConfig.reach_from must be one of {REACH_FROM}, found {cfg.reach_from!r}")
     torch.manual_seed(cfg.seed)
@@ -339,7 +379,7 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
     samples = drop_outliers(samples, cfg.outlier_ratio, log)
     if field_config.n_handles != subspace.n_handles:
         field_config = dataclasses.replace(field_config, n_handles=subspace.n_handles)
-    data = build_data(samples, mesh, subspace, cfg, frame)
+    data = build_data(samples, mesh, subspace, cfg, frame, collider)
     val_s = split_groups(data.groups, cfg.val_fraction, cfg.seed)
     tr_s = ~val_s
     trn = data.nodes.sid
@@ -416,5 +456,6 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
                "n_edges": int(Ttr.n_edges), "reach": reach, "reach_energy_radius": data.reach,
                "reach_from": cfg.reach_from, "reach_curve": curve,
                "max_displacement": data.max_displacement, "device": str(dev), "frame": frame,
+               "frame_meta": data.frame_meta,
                "seconds": time.perf_counter() - t0}
     return TrainResult(model.cpu(), norm, history, metrics)
