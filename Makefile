@@ -43,7 +43,7 @@ TRAIN_duck_fingertip := --shared-handles --val-by location
 GEN_duck_fingertip := --scene duck --collider fingertip --configurations 3 --locations 40 --rotations 1 --depths 2
 TRAIN_hand_cube := --outlier-ratio 3
 GEN_hand_cube := --scene hand --collider cube --configurations 1 --locations 40 --rotations 2 --depths 3
-TRAIN_hand_sphere := --outlier-ratio 3
+TRAIN_hand_sphere := --outlier-ratio 3 --reach-max 0.04
 GEN_hand_sphere := --scene hand --collider sphere --configurations 1 --locations 40 --rotations 1 --depths 3
 MODELS := jelly_sphere jelly_star duck_sphere duck_fingertip hand_cube hand_sphere
 

@@ -27,6 +27,7 @@ train:
                         # barely learnt: the cut lowered every shipped field's validation error
   reach_tolerance: 0.005
   reach_floor_margin: 0.01  # [m]
+  reach_max: null       # [m] an upper bound on the reach (null: none): fewer points per step
   val_fraction: 0.2     # configurations held out for validation / early stopping
   patience: 30
   max_steps_per_epoch: 100  # an epoch: a random subset of <= 100 steps (~18 ms each on CPU at 4096)

@@ -323,3 +323,12 @@ def test_reach_from_validation_sets_the_checkpoint_reach():
 
     with pytest.raises(DataError, match="reach_from"):
         train_field(train, mesh, sub, fc, TrainConfig(**base, reach_from="nearest"))
+    # an upper bound: the same field (seeded), its reach cut to the bound, never below the floor
+    cap = 0.5 * (0.03 + v["reach"])
+    c = train_field(train, mesh, sub, fc, TrainConfig(**base, reach_max=cap), collider_radius=0.02)
+    assert v["reach"] > 0.03 and c.metrics["reach"] == cap and c.metrics["reach_max"] == cap
+    assert c.metrics["reach_curve"] == v["reach_curve"]
+    big = train_field(train, mesh, sub, fc, TrainConfig(**base, reach_max=1.0), collider_radius=0.02)
+    assert big.metrics["reach"] == v["reach"]
+    with pytest.raises(DataError, match="reach_max .* below the reach's floor"):
+        train_field(train, mesh, sub, fc, TrainConfig(**base, reach_max=0.025), collider_radius=0.02)

@@ -54,6 +54,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--reach-from", choices=REACH_FROM,
                    help="where the field's reach comes from: the targets' energy radius, or "
                         "the validation error (TrainConfig.reach_from; default: config, validation)")
+    p.add_argument("--reach-max", type=float,
+                   help="upper bound on the field's reach [m] (TrainConfig.reach_max; default: "
+                        "config, none)")
     p.add_argument("--frame", choices=("auto",) + FRAMES, default="auto",
                    help="the field's frame (auto: 'contact' for a sphere, else 'collider'; "
                         "features.field_frame)")
@@ -90,7 +93,8 @@ def main(argv=None) -> int:
         ocfg = from_dict(ObjectSpaceConfig, raw.get("object_space", {}), "train.yaml:object_space")
         over = {k: v for k, v in (("epochs", args.epochs), ("device", args.device),
                                   ("seed", args.seed), ("outlier_ratio", args.outlier_ratio),
-                                  ("val_by", args.val_by), ("reach_from", args.reach_from))
+                                  ("val_by", args.val_by), ("reach_from", args.reach_from),
+                                  ("reach_max", args.reach_max))
                 if v is not None}
         if args.shared_handles:
             over["shared_handles"] = True

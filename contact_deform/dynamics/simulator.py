@@ -32,6 +32,7 @@ from scipy.linalg import lapack
 
 from .. import kernels
 from ..errors import ConfigError
+from ..field.features import CONTACT_CUTOFF
 from ..geometry import Pose
 from .contact import (ColliderStage, ContactInfo, PointBasis, RadialField, SurfaceContact,
                       _embed_apply, node_first_pass, taper_scalar)
@@ -135,6 +136,8 @@ class Simulator:
         # reaches the output and the contact rows only through these (the rest of the
         # interior needs no evaluation: 7% of the hand's nodes, 32% of the duck's)
         self._surf_nodes = scene.mesh.surface_nodes  # the "contact" frames' points
+        self._surf_mask = np.zeros(scene.mesh.n_nodes, bool)
+        self._surf_mask[self._surf_nodes] = True
         self._emb_nodes = np.zeros(scene.mesh.n_nodes + 1, bool)
         self._emb_nodes[self._emb_idx[self._emb_w != 0]] = True
         self._emb_nodes = self._emb_nodes[:-1]
@@ -460,9 +463,10 @@ class Simulator:
                               col_max=self._col_max)
 
     def _stage(self, name: str, fld, pose: Pose, reach: float, cand: np.ndarray,
-               frames, nodes: np.ndarray) -> ColliderStage:
+               frames, nodes: np.ndarray, in_reach: np.ndarray | None = None) -> ColliderStage:
         """The ColliderStage of collider ``name`` (its field prepared for this substep).
-        nodes: (>= n, 3) the tet nodes at this substep's predicted state."""
+        nodes: (>= n, 3) the tet nodes at this substep's predicted state; in_reach: (n,) bool,
+        those within ``reach`` of the collider origin, if known."""
         col = self.scene.colliders[name]
         st = ColliderStage(name, col, pose, fld, reach, self._limit(fld), cand)
         if fld is not None:
@@ -471,7 +475,12 @@ class Simulator:
             # state, held for the substep (features.contact_frame)
             fr = getattr(fld, "field_rotation", None)
             if getattr(fld, "frame_from_surface", False):
-                st.Rf = np.asarray(fr(pose.R, pose.t, nodes[self._surf_nodes], col))
+                # only surface nodes within radius + the weights' cutoff carry weight
+                # (features.surface_contact_frame); within reach when reach covers that
+                sn = self._surf_nodes
+                if in_reach is not None and reach >= col.radius + CONTACT_CUTOFF * fld.frame_margin:
+                    sn = np.flatnonzero(in_reach & self._surf_mask)
+                st.Rf = np.asarray(fr(pose.R, pose.t, nodes[sn], col))
             else:
                 st.Rf = np.asarray(fr(pose.R), float) if callable(fr) else pose.R
             fld.prepare(frames, st.Rf, pose.t)
@@ -533,14 +542,16 @@ class Simulator:
                     fld = None  # clear of the object: no field this substep (not evaluated)
             if fld is not None and frames is None:
                 frames = self.subspace.frames(self.q)
-            st = self._stage(name, fld, pose, reach, np.zeros(0, np.int64), frames, nodes)
+            inr = None
+            if fld is not None:  # the tet nodes within the field's reach
+                dn = nodes[:-1] - pose.t
+                inr = np.einsum("ij,ij->i", dn, dn) < reach * reach
+            st = self._stage(name, fld, pose, reach, np.zeros(0, np.int64), frames, nodes, inr)
             if cfg.contact_margin > 0:  # the contact rows: within margin + this substep's sweep
                 st.margin = min(cfg.reach_margin, cfg.contact_margin + self._sweep.get(name, 0.0))
             if fld is not None:
                 st.gain = gain
-                dn = nodes[:-1] - pose.t
-                idx = np.flatnonzero((np.einsum("ij,ij->i", dn, dn) < reach * reach)
-                                     & self._emb_nodes)
+                idx = np.flatnonzero(inr & self._emb_nodes)
                 st.nodes, st.xn, st.n_nodes = idx, nodes[idx], n
                 st.Wn = self._node_weights(fld, idx)
                 node_first_pass(st, cfg.taper_width)

@@ -8,6 +8,7 @@
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -95,20 +96,38 @@ def contact_frame(e3: np.ndarray | None, up=UP) -> np.ndarray:
     Not in the paper, which parameterises the field in the collider frame T_c (Eq. 2): for a
     sphere T_c's axes are arbitrary, and this frame is ours (measured on the jelly: held-out
     error 0.771 in world axes, 0.731 in this frame; docs/STATUS.md)."""
-    up = np.asarray(up, np.float64)
-    up = up / np.linalg.norm(up)
-    e3 = -up if e3 is None else np.asarray(e3, np.float64) / np.linalg.norm(e3)
-    h = np.eye(3)[int(np.argmin(np.abs(up)))]
-    h = h - up * (h @ up)
-    h /= np.linalg.norm(h)
-    g = _smoothstep(abs(float(e3 @ up)), 0.95, 0.8)
-    ref = g * (up - e3 * (e3 @ up)) + (1.0 - g) * (h - e3 * (e3 @ h))
-    n = float(np.linalg.norm(ref))
-    if n < 1e-9:  # the one direction where the projections cancel: any normal to e3
-        ref = np.cross(e3, h if abs(e3 @ h) < 0.9 else up)
-        n = float(np.linalg.norm(ref))
-    e1 = ref / n
-    return np.stack([e1, np.cross(e3, e1), e3], axis=1)
+    # scalar arithmetic on 3-vectors: once per collider and substep at run time, where a
+    # dozen small numpy calls cost ~40 us
+    ux, uy, uz = (float(v) for v in up)
+    nu = math.sqrt(ux * ux + uy * uy + uz * uz)
+    ux, uy, uz = ux / nu, uy / nu, uz / nu
+    if e3 is None:
+        cx, cy, cz = -ux, -uy, -uz
+    else:
+        cx, cy, cz = (float(v) for v in e3)
+        nc = math.sqrt(cx * cx + cy * cy + cz * cz)
+        cx, cy, cz = cx / nc, cy / nc, cz / nc
+    k = min(range(3), key=lambda i: abs((ux, uy, uz)[i]))  # the world axis most normal to up
+    hx, hy, hz = (1.0 if k == 0 else 0.0), (1.0 if k == 1 else 0.0), (1.0 if k == 2 else 0.0)
+    hu = hx * ux + hy * uy + hz * uz
+    hx, hy, hz = hx - hu * ux, hy - hu * uy, hz - hu * uz
+    nh = math.sqrt(hx * hx + hy * hy + hz * hz)
+    hx, hy, hz = hx / nh, hy / nh, hz / nh
+    cu = cx * ux + cy * uy + cz * uz
+    ch = cx * hx + cy * hy + cz * hz
+    g = _smoothstep(abs(cu), 0.95, 0.8)
+    rx = g * (ux - cu * cx) + (1.0 - g) * (hx - ch * cx)
+    ry = g * (uy - cu * cy) + (1.0 - g) * (hy - ch * cy)
+    rz = g * (uz - cu * cz) + (1.0 - g) * (hz - ch * cz)
+    n = math.sqrt(rx * rx + ry * ry + rz * rz)
+    if n < 1e-9:  # where the projections cancel: any normal to e3
+        ax, ay, az = (hx, hy, hz) if abs(ch) < 0.9 else (ux, uy, uz)
+        rx, ry, rz = cy * az - cz * ay, cz * ax - cx * az, cx * ay - cy * ax
+        n = math.sqrt(rx * rx + ry * ry + rz * rz)
+    ex, ey, ez = rx / n, ry / n, rz / n
+    # e2 = e3 x e1
+    fx, fy, fz = cy * ez - cz * ey, cz * ex - cx * ez, cx * ey - cy * ex
+    return np.array([[ex, fx, cx], [ey, fy, cy], [ez, fz, cz]])
 
 
 def surface_contact_frame(collider, R: np.ndarray, t: np.ndarray, points: np.ndarray,

@@ -64,6 +64,10 @@ class TrainConfig:
     reach_from: str = "validation"
     reach_tolerance: float = 0.005
     reach_floor_margin: float = 0.01  # [m]
+    # An upper bound on the reach [m] (None: none), at least the floor above: the run time's
+    # cost grows with the nodes within reach, so a scene with a step budget (issue 6's node
+    # latency) may trade the last validation gains for fewer points.
+    reach_max: float | None = None
     # The first layer's handle blocks as one shared block plus small per-handle ones
     # (ContactField.add_shared_block); specific_decay: L2 weight on the per-handle parts
     # (sum of squares, in units of the loss). Off: independent blocks (the plain Eq. 4 fit).
@@ -370,6 +374,10 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
     metrics["frame_meta"] holds the frame's checkpoint meta (features.FRAME_KEYS)."""
     if collider is not None:
         collider_radius = max(collider_radius, float(collider.radius))
+    floor = collider_radius + cfg.reach_floor_margin
+    if cfg.reach_max is not None and not cfg.reach_max >= floor:
+        raise DataError(f"TrainConfig.reach_max {cfg.reach_max!r} m is below the reach's floor, "
+                        f"the collider's radius + reach_floor_margin = {floor:.4f} m")
     if cfg.reach_from not in REACH_FROM:
         raise DataError(f"TrainConfig.reach_from must be one of {REACH_FROM}, found {cfg.reach_from!r}")
     torch.manual_seed(cfg.seed)
@@ -444,17 +452,19 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
     model.fold_shared_block()
     model.eval()
     reach = data.reach
-    curve = prediction_reach(model, Tva if Tva is not None else Ttr, data.reach,
-                             collider_radius + cfg.reach_floor_margin, cfg.reach_tolerance)
+    curve = prediction_reach(model, Tva if Tva is not None else Ttr, data.reach, floor,
+                             cfg.reach_tolerance)
     if cfg.reach_from == "validation":
         reach = curve["radius"]
+    if cfg.reach_max is not None:
+        reach = min(reach, float(cfg.reach_max))
     metrics = {"best_epoch": best_epoch, "epochs_run": len(history),
                "train": evaluate_split(model, Ttr, cfg.edge_weight),
                "val": evaluate_split(model, Tva, cfg.edge_weight) if Tva is not None else None,
                "n_samples": data.n_samples, "n_train_samples": int(tr_s.sum()),
                "n_val_samples": int(val_s.sum()), "n_points": int(Ttr.n_nodes),
                "n_edges": int(Ttr.n_edges), "reach": reach, "reach_energy_radius": data.reach,
-               "reach_from": cfg.reach_from, "reach_curve": curve,
+               "reach_from": cfg.reach_from, "reach_max": cfg.reach_max, "reach_curve": curve,
                "max_displacement": data.max_displacement, "device": str(dev), "frame": frame,
                "frame_meta": data.frame_meta,
                "seconds": time.perf_counter() - t0}
