@@ -38,3 +38,7 @@ train:
 object_space:           # Romero et al. 2021 baseline
   n_components: 32
   widths: [64, 64]
+# The field's frame where contact-deform-train --frame auto (features.field_frame: "contact"
+# for a sphere, else "collider") measured worse, as scene/collider: frame.
+frames:
+  duck/sphere: translation  # held out 0.795 in world axes, 0.838 in the contact frame

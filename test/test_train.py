@@ -241,6 +241,20 @@ def test_cli_trains_from_a_sample_directory_and_records_the_command(tmp_path, mo
                  "--frame", "contact", "--no-progress"]) == 0
     rc = load_field(tmp_path / "c.pt", scene)
     assert rc.frame == "contact" and rc.meta["frame_up"] == [0.0, 0.0, 1.0]
+    # auto follows the config's per scene/collider frames; a bad entry is refused
+    import yaml
+
+    from contact_deform.config import read_yaml
+
+    base = read_yaml("train.yaml")
+    for entry, code in (("translation", 0), ("sideways", 2)):
+        cfg = tmp_path / f"train_{entry}.yaml"
+        cfg.write_text(yaml.safe_dump({**base, "frames": {"toy/sphere": entry}}))
+        out = tmp_path / f"f_{entry}.pt"
+        assert main(["--data", str(data), "--out", str(out), "--epochs", "1", "--config", str(cfg),
+                     "--no-progress"]) == code
+        assert out.exists() == (code == 0)
+    assert load_field(tmp_path / "f_translation.pt", scene).frame == "translation"
     scene.digest = lambda: "beef"  # the scene changed since the samples were made
     assert main(["--data", str(data), "--out", str(tmp_path / "x.pt"), "--no-progress"]) == 2
     assert not (tmp_path / "x.pt").exists()

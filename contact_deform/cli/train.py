@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from ..config import from_dict, read_yaml
-from ..errors import ContactDeformError, DataError
+from ..errors import ConfigError, ContactDeformError, DataError
 from ..field.baselines import ObjectSpaceConfig, train_object_space
 from ..field.checkpoint import save_checkpoint
 from ..field.data import SampleSet
@@ -58,7 +58,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="upper bound on the field's reach [m] (TrainConfig.reach_max; default: "
                         "config, none)")
     p.add_argument("--frame", choices=("auto",) + FRAMES, default="auto",
-                   help="the field's frame (auto: 'contact' for a sphere, else 'collider'; "
+                   help="the field's frame (auto: the config's frames entry for the scene/"
+                        "collider, else 'contact' for a sphere and 'collider' otherwise; "
                         "features.field_frame)")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
@@ -91,6 +92,11 @@ def main(argv=None) -> int:
         fcfg = from_dict(FieldConfig, raw.get("field", {}), "train.yaml:field")
         tcfg = from_dict(TrainConfig, raw.get("train", {}), "train.yaml:train")
         ocfg = from_dict(ObjectSpaceConfig, raw.get("object_space", {}), "train.yaml:object_space")
+        # per scene/collider field frames where --frame auto's choice measured worse
+        frames_cfg = raw.get("frames") or {}
+        if not isinstance(frames_cfg, dict) or any(v not in FRAMES for v in frames_cfg.values()):
+            raise ConfigError(f"{args.config}: frames must map 'scene/collider' to one of "
+                              f"{FRAMES}, found {frames_cfg!r}")
         over = {k: v for k, v in (("epochs", args.epochs), ("device", args.device),
                                   ("seed", args.seed), ("outlier_ratio", args.outlier_ratio),
                                   ("val_by", args.val_by), ("reach_from", args.reach_from),
@@ -130,7 +136,10 @@ def main(argv=None) -> int:
             model.save(out, ck_meta)
         else:
             fcfg = dataclasses.replace(fcfg, n_handles=scene.subspace.n_handles)
-            frame = args.frame if args.frame != "auto" else field_frame(meta.get("collider_params"))
+            frame = args.frame
+            if frame == "auto":
+                frame = frames_cfg.get(f"{meta['scene']}/{meta['collider']}") or \
+                    field_frame(meta.get("collider_params"))
             res = train_field(chosen, scene.mesh, scene.subspace, fcfg, tcfg, frame=frame,
                               collider=scene.colliders[meta["collider"]])
             metrics = res.metrics
