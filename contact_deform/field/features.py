@@ -17,7 +17,6 @@ from ..geometry import Pose
 
 
 FRAMES = ("collider", "translation", "contact")
-FRAME_KEYS = ("frame", "frame_up", "frame_margin")  # the checkpoint meta of a field's frame
 UP = (0.0, 0.0, 1.0)  # the scenes' up axis (world z): the "contact" frame's e1 reference
 CONTACT_MARGIN = 1e-3  # [m] default softness of the "contact" frame's weights
 CONTACT_CUTOFF = 8.0  # the weights reach zero at phi = CONTACT_CUTOFF x margin
@@ -130,20 +129,29 @@ def contact_frame(e3: np.ndarray | None, up=UP) -> np.ndarray:
     return np.array([[ex, fx, cx], [ey, fy, cy], [ez, fz, cz]])
 
 
-def surface_contact_frame(collider, R: np.ndarray, t: np.ndarray, points: np.ndarray,
-                          up=UP, margin: float = CONTACT_MARGIN) -> np.ndarray:
-    """The "contact" frame R_f of ``collider`` at pose (R, t) against the object's surface
-    nodes ``points`` (k, 3) world (x_s's surface: the frame sees the subspace state only, as
-    the field's inputs do, Eq. 2-3). Only the points within the collider's bounding radius
-    plus the weights' cutoff of t can carry weight (phi >= |x - t| - radius); the SDF is
-    evaluated at those alone."""
+def surface_contact_direction(collider, R: np.ndarray, t: np.ndarray, points: np.ndarray,
+                              margin: float = CONTACT_MARGIN) -> np.ndarray | None:
+    """``contact_direction`` of ``collider`` at pose (R, t) against the object's surface nodes
+    ``points`` (k, 3) world (x_s's surface: the frame sees the subspace state only, as the
+    field's inputs do, Eq. 2-3), or None. Only the points within the collider's bounding
+    radius plus the weights' cutoff of t can carry weight (phi >= |x - t| - radius); the SDF
+    is evaluated at those alone."""
     pts = np.asarray(points, np.float64)
     t = np.asarray(t, np.float64)
     d = pts - t
     rc = float(collider.radius) + CONTACT_CUTOFF * margin
     pts = pts[np.einsum("ij,ij->i", d, d) < rc * rc]
-    phi = collider.sdf_world(Pose(np.asarray(R, np.float64), t), pts)[0] if len(pts) else np.zeros(0)
-    return contact_frame(contact_direction(pts, phi, t, margin), up)
+    if not len(pts):
+        return None
+    phi = collider.sdf_world(Pose(np.asarray(R, np.float64), t), pts)[0]
+    return contact_direction(pts, phi, t, margin)
+
+
+def surface_contact_frame(collider, R: np.ndarray, t: np.ndarray, points: np.ndarray,
+                          up=UP, margin: float = CONTACT_MARGIN) -> np.ndarray:
+    """The "contact" frame R_f (``contact_frame``) of ``collider`` at pose (R, t) against the
+    object's surface nodes ``points`` (``surface_contact_direction``)."""
+    return contact_frame(surface_contact_direction(collider, R, t, points, margin), up)
 
 
 def collider_points(x: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:

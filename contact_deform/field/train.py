@@ -123,7 +123,7 @@ class FieldData:
     max_displacement: float = 0.0  # largest target |r| [m]
     n_samples: int = 0
     sample_weight: np.ndarray | None = None  # (S,) loss weight per sample, mean 1
-    frame_meta: dict = field(default_factory=dict)  # features.FRAME_KEYS for the checkpoint
+    frame_meta: dict = field(default_factory=dict)  # frame, frame_up, frame_margin: checkpoint meta
 
 
 def energy_radius(dist: np.ndarray, energy: np.ndarray, share: float) -> float:
@@ -142,16 +142,14 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
     so the field learns zero there). frame: features.field_frame of the collider (other than
     "collider", the stored collider-frame targets r = R^T d are turned into the field's frame,
     r_f = R_f^T d: "translation" R_f = I; "contact" R_f from x_s's surface nodes and the
-    collider, ``collider`` required: ``contact_frames``)."""
+    collider, ``collider`` required: ``features.contact_frame``)."""
     if cfg.val_by not in VAL_BY:  # before any work
         raise DataError(f"TrainConfig.val_by must be one of {VAL_BY}, found {cfg.val_by!r}")
     if frame not in FRAMES:
         raise DataError(f"field frame must be one of {FRAMES}, found {frame!r}")
-    frames_f = None
-    if frame == "contact":
-        if collider is None:
-            raise DataError("the 'contact' field frame needs the collider (build_data collider=)")
-        frames_f = contact_frames(samples, mesh, subspace, collider)
+    if frame == "contact" and collider is None:
+        raise DataError("the 'contact' field frame needs the collider (build_data collider=)")
+    sn = mesh.surface_nodes
     rng = np.random.default_rng(cfg.seed)
     edges = surface_edges(mesh.faces)
     n = mesh.n_nodes
@@ -163,11 +161,21 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
         if r.shape != (n, 3):
             raise DataError(f"sample {int(smp.get('index', s))}: r is {r.shape}, mesh has {n} nodes")
         q, R, t = smp["q"], np.asarray(smp["R"], np.float64), np.asarray(smp["t"], np.float64)
-        Rf = frames_f[s] if frames_f is not None else frame_rotation(R, frame)
+        xs = subspace.deform(q)
+        if frame == "contact":  # from x_s's surface nodes, as the run time builds it
+            surf = xs[sn]
+            e3 = contact_direction(surf, collider.sdf_world(Pose(R, t), surf)[0], t)
+            if e3 is None:
+                raise DataError(f"sample {int(smp.get('index', s))}: no surface node within "
+                                f"{CONTACT_CUTOFF * CONTACT_MARGIN * 1e3:.0f} mm of the "
+                                "collider, no contact frame")
+            Rf = contact_frame(e3, UP)
+        else:
+            Rf = frame_rotation(R, frame)
         if Rf is not R:  # targets r = R^T d -> Rf^T d
             r = (r @ R.T) @ Rf
             R = Rf
-        z = (subspace.deform(q) - t) @ R  # Eq. 2
+        z = (xs - t) @ R  # Eq. 2
         rels.append(relative_frames(subspace.frames(q), R, t))  # Eq. 3
         cfgs.append(int(smp["config_index"]))
         locs.append(int(smp["contact_node"]))
@@ -204,28 +212,8 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
     sw = 1.0 / np.maximum(msq, floor) if cfg.relative_weighting else np.ones(len(msq))
     return FieldData(np.stack(rels), W, cat(nd), cat(ea), cat(eb), groups,
                      float(max(reach_z) if reach_z else 0.0), rmax, len(rels), sw / sw.mean(),
-                     frame_meta={"frame": frame} if frames_f is None else
+                     frame_meta={"frame": frame} if frame != "contact" else
                      {"frame": frame, "frame_up": list(UP), "frame_margin": CONTACT_MARGIN})
-
-
-def contact_frames(samples, mesh, subspace, collider, margin: float = CONTACT_MARGIN,
-                   up=UP) -> np.ndarray:
-    """(S, 3, 3) the samples' "contact" frame rotations: each sample's contact direction from
-    x_s(q)'s surface nodes (``features.contact_direction``), its frame about ``up``
-    (``features.contact_frame``), as the run time builds it (``FieldRuntime.field_rotation``)."""
-    sn = mesh.surface_nodes
-    out = []
-    for s, smp in enumerate(samples):
-        q, R, t = smp["q"], np.asarray(smp["R"], np.float64), np.asarray(smp["t"], np.float64)
-        xs = subspace.deform(q)[sn]
-        phi = collider.sdf_world(Pose(R, t), xs)[0]
-        e3 = contact_direction(xs, phi, t, margin)
-        if e3 is None:
-            raise DataError(f"sample {int(smp.get('index', s))}: no surface node within "
-                            f"{CONTACT_CUTOFF * margin * 1e3:.0f} mm of the collider, "
-                            "no contact frame")
-        out.append(contact_frame(e3, up))
-    return np.stack(out)
 
 
 def split_groups(groups: np.ndarray, fraction: float, seed: int) -> np.ndarray:
@@ -371,7 +359,7 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
     collider_radius: the collider's bounding radius about its origin [m], the least reach
     ``reach_from: validation`` may choose (with ``reach_floor_margin``); collider: the
     Collider (its radius is taken from it when given), needed by the "contact" frame.
-    metrics["frame_meta"] holds the frame's checkpoint meta (features.FRAME_KEYS)."""
+    metrics["frame_meta"] holds the frame's checkpoint meta (frame, frame_up, frame_margin)."""
     if collider is not None:
         collider_radius = max(collider_radius, float(collider.radius))
     floor = collider_radius + cfg.reach_floor_margin
