@@ -172,6 +172,53 @@ def score(fn, samples: list[dict], scene, collider, timed: bool = True) -> dict:
     return out
 
 
+def reach_ceiling(samples: list[dict], scene, reach: float) -> dict:
+    """What a field of this reach can reach at best, from the ground truth alone (a diagnostic
+    of the report; no method is scored here). Per held-out sample with contact, over all tet
+    nodes (as ``score``), the nodes beyond ``reach`` of the collider origin being F:
+
+    - cut: the field's run time sets u = 0 on F (``_Field``), so even u = u_gt on the rest
+      leaves ||u_gt on F|| / ||u_gt||;
+    - projected: the best any field of this reach reaches if its output were taken into the
+      null space of the subspace basis U (the space the ground truth lies in, Sec. 4.3:
+      U^T d = 0 on the free dofs) by P = I - U (U^T U)^+ U^T. For a field f that is zero on F,
+      min_f ||P f - d|| = min_a ||(d - U a) on F|| (choose f = d - U a inside the reach; a
+      least-squares fit on F's free dofs), the error the far-field counter-displacement
+      leaves when the subspace absorbs what it can.
+    """
+    from .fem.solver import free_dof_mask
+
+    sub = scene.subspace
+    free = free_dof_mask(scene.mesh.n_nodes, scene.fixed_nodes)
+    U = sp.csr_matrix(sub.basis)
+    cut, proj = [], []
+    for s in samples:
+        d = np.asarray(s["r"], np.float64) @ np.asarray(s["R"]).T  # world (n, 3)
+        if not float(np.abs(d).max(initial=0.0)) > NO_CONTACT:
+            continue
+        xs = sub.deform(s["q"])
+        dd = xs - np.asarray(s["t"], np.float64)
+        far = np.einsum("ij,ij->i", dd, dd) > reach ** 2  # _Field's live set is <= reach
+        nd2 = float((d ** 2).sum())
+        cut.append(math.sqrt(float((d[far] ** 2).sum()) / nd2))
+        rows = np.flatnonzero(np.repeat(far, 3) & free)
+        if len(rows) == 0:
+            proj.append(0.0)
+            continue
+        A, b = U[rows].toarray(), d.ravel()[rows]
+        a = np.linalg.lstsq(A, b, rcond=None)[0]
+        proj.append(math.sqrt(float(((b - A @ a) ** 2).sum()) / nd2))
+
+    def stats(v):
+        v = v or [float("nan")]
+        return {"relative_error_mean": float(np.mean(v)),
+                "relative_error_p95": float(np.percentile(v, 95))}
+
+    return {"reach_m": float(reach) if math.isfinite(reach) else None, "samples": len(cut),
+            "cut": stats(cut),
+            "projected": stats(proj)}
+
+
 # the training choices of the evaluated checkpoint that the fields trained here copy
 # (the dense ablation, the network sizes, the configuration sweep): same recipe, quick length
 RECIPE_KEYS = ("shared_handles", "specific_decay", "val_by", "outlier_ratio", "reach_from",
@@ -427,6 +474,10 @@ def evaluate(inp: Inputs, out: str | Path, es: EvalSettings, log=print) -> dict:
     cold = fem_inprocess(inp, 0 if es.quick else es.fem_timing_samples)
     if cold is not None:
         methods["full_fem"]["inprocess"] = cold
+    ceiling = reach_ceiling(inp.heldout, scene, fns["contact_centric"].reach)
+    log(f"evaluate: the field's reach allows at best "
+        f"{ceiling['cut']['relative_error_mean']:.3f} (cut), "
+        f"{ceiling['projected']['relative_error_mean']:.3f} (projected)")
     sizes = _network_sizes(inp, fcfg, methods["contact_centric"], es, log)
     evc = _error_vs_configurations(inp, fcfg, es, log)
 
@@ -451,7 +502,7 @@ def evaluate(inp: Inputs, out: str | Path, es: EvalSettings, log=print) -> dict:
         "train_samples": len(inp.train), "test_samples": len(inp.heldout),
         "test_configurations": len({int(s["config_index"]) for s in inp.heldout}),
         "n_nodes": int(scene.mesh.n_nodes), "n_handles": int(sub.n_handles),
-        "methods": methods, "network_sizes": sizes, "error_vs_configurations": evc,
+        "methods": methods, "reach_ceiling": ceiling, "network_sizes": sizes, "error_vs_configurations": evc,
         "trained_here": trained,
         "acceptance": {"contact_centric_mean_bound": bound,
                        "contact_centric_within_bound": cc <= bound,
@@ -497,6 +548,7 @@ def report_markdown(rep: dict) -> str:
           "recorded null-space solve time (warm-started along the depths)"
           + (f", {fem['ms_per_eval_cold']:.0f} ms solved again here from a cold start"
              if fem else "") + ".", "",
+          *_ceiling_markdown(rep.get("reach_ceiling")),
           "## Network sizes (contact-centric)", "",
           "| widths | rel. error mean | ms / eval | source |", "|---|---|---|---|"]
     for s in rep["network_sizes"]:
@@ -522,6 +574,22 @@ def report_markdown(rep: dict) -> str:
     if rep.get("command"):
         L.insert(2, f"Command: `{rep['command']}`\n")
     return "\n".join(L)
+
+
+def _ceiling_markdown(c: dict | None) -> list[str]:
+    if not c:
+        return []
+    where = (f"within {c['reach_m'] * 1e3:.1f} mm of the collider origin (u = 0 beyond)"
+             if c["reach_m"] is not None else "at every node (no reach)")
+    return ["## What the field's reach allows (from the ground truth)", "",
+            f"The contact-centric field runs {where}. Even a field exact inside that reach "
+            "leaves:", "",
+            "| | rel. error mean | rel. error p95 |", "|---|---|---|",
+            f"| cut: u = u_gt inside the reach, 0 beyond (the run time's rule) | "
+            f"{c['cut']['relative_error_mean']:.3f} | {c['cut']['relative_error_p95']:.3f} |",
+            f"| projected: the best field of this reach with its output taken into the null "
+            f"space of U, as the ground truth is | {c['projected']['relative_error_mean']:.3f} "
+            f"| {c['projected']['relative_error_p95']:.3f} |", ""]
 
 
 def finite_report(rep: dict) -> bool:

@@ -234,3 +234,56 @@ def test_report_paths_are_shown_without_this_machines_prefix(tmp_path, monkeypat
     assert shown("data/heldout") == "data/heldout"
     outside = tmp_path.parent / "elsewhere" / "m.pt"
     assert shown(outside) == str(outside)
+
+
+def test_reach_ceiling_is_the_least_error_a_field_of_that_reach_can_have(pipeline):
+    """The report's reach_ceiling against independent computations on held-out samples:
+    cut = the score of u_gt cut at the reach; projected = the least ||P f - d|| / ||d|| over
+    every f that is zero beyond the reach, P the null-space projector built here densely."""
+    from contact_deform.fem.solver import free_dof_mask
+
+    _, _, out = pipeline
+    scene = build_scene(SCENE, VARIANT)
+    sub, col = scene.subspace, scene.colliders[COLLIDER]
+    held = [s for s in SampleSet(out / "heldout") if np.abs(s["r"]).max() > ev.NO_CONTACT][:3]
+    assert held
+    reach = 0.035
+
+    def gt(s):
+        return np.asarray(s["r"], np.float64) @ np.asarray(s["R"]).T
+
+    def inside(s):
+        return np.linalg.norm(sub.deform(s["q"]) - np.asarray(s["t"]), axis=1) <= reach
+
+    c = ev.reach_ceiling(held, scene, reach)
+    assert c["samples"] == len(held) and c["reach_m"] == reach
+    cut = ev.score(lambda s: (sub.deform(s["q"]), gt(s) * inside(s)[:, None]), held, scene, col,
+                   timed=False)
+    assert c["cut"]["relative_error_mean"] == pytest.approx(cut["relative_error_mean"], rel=1e-12)
+    assert 0.0 < c["cut"]["relative_error_mean"] < 1.0  # the reach holds part of the dent
+
+    free = free_dof_mask(scene.mesh.n_nodes, scene.fixed_nodes)
+    C = sub.basis.toarray()[free]
+    P = np.eye(len(C)) - C @ np.linalg.pinv(C)  # on the free dofs
+    best = []
+    for s in held:
+        d = gt(s).ravel()[free]
+        assert np.linalg.norm(P @ d - d) < 1e-6 * np.linalg.norm(d)  # the truth: U^T d = 0
+        cols = np.flatnonzero(np.repeat(inside(s), 3)[free])
+        f = np.linalg.lstsq(P[:, cols], d, rcond=None)[0]  # the best f zero beyond the reach
+        best.append(np.linalg.norm(P[:, cols] @ f - d) / np.linalg.norm(gt(s)))
+        # no f of that support does better: random perturbations of the optimum
+        rng = np.random.default_rng(7)
+        for _ in range(3):
+            g = f + 1e-3 * rng.standard_normal(len(f))
+            assert np.linalg.norm(P[:, cols] @ g - d) / np.linalg.norm(gt(s)) >= best[-1]
+    assert c["projected"]["relative_error_mean"] == pytest.approx(np.mean(best), rel=1e-6)
+    assert c["projected"]["relative_error_mean"] < c["cut"]["relative_error_mean"]
+    # no reach: nothing is cut
+    none = ev.reach_ceiling(held, scene, np.inf)
+    assert none["reach_m"] is None
+    assert none["cut"]["relative_error_mean"] == 0.0 == none["projected"]["relative_error_mean"]
+    # and the report carries it, at the model's reach
+    rep = json.loads((out / "report.json").read_text())
+    assert set(rep["reach_ceiling"]) == {"reach_m", "samples", "cut", "projected"}
+    assert "## What the field's reach allows" in (out / "report.md").read_text()
