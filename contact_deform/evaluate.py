@@ -28,6 +28,7 @@ import scipy.sparse as sp
 from . import render
 from .config import from_dict, read_yaml
 from .errors import DataError
+from .field.nullspace import NullSpaceOutput
 from .geometry import Pose
 from .paths import shown
 from .heldout import (HELDOUT_MODES, HELDOUT_TEXT, heldout_gaps, heldout_plan,  # noqa: F401
@@ -77,11 +78,15 @@ class _Field:
     of the collider origin (|z| <= reach, the checkpoint's meta; u = 0 beyond: "points far
     from every collider carry u = 0"), W cast once to the runtime's dtype."""
 
-    def __init__(self, rt, subspace, collider=None, surface_nodes=None):
+    def __init__(self, rt, subspace, collider=None, surface_nodes=None, nullspace=None):
         self.rt, self.sub = rt, subspace
         self.W = sp.csr_matrix(subspace.weights.astype(rt.dtype))
         self.reach = float(rt.reach) if rt.reach else np.inf
         self.collider, self.surface_nodes = collider, surface_nodes  # the "contact" frame's
+        # a projected field's output is taken into the null space of U (nullspace.py)
+        self.nullspace = nullspace if rt.projection == "nullspace" else None
+        if rt.projection == "nullspace" and nullspace is None:
+            raise ValueError("a null-space projected field needs the scene's NullSpaceOutput")
 
     def __call__(self, s):
         q, t = s["q"], np.asarray(s["t"])
@@ -96,7 +101,15 @@ class _Field:
             self.rt.prepare(self.sub.frames(q), R, t)
             r, _ = self.rt.evaluate(z[live], self.W[live])
             u[live] = r @ R.T
+            if self.nullspace is not None:
+                u = self.nullspace.apply(u)
         return xs, u
+
+
+def field_fn(rt, scene, collider: str) -> _Field:
+    """The report's evaluation function of FieldRuntime ``rt`` for ``scene`` + ``collider``."""
+    ns = NullSpaceOutput.for_scene(scene) if rt.projection == "nullspace" else None
+    return _Field(rt, scene.subspace, scene.colliders[collider], scene.mesh.surface_nodes, ns)
 
 
 class _Projection:
@@ -132,7 +145,8 @@ class _Zero:
 def method_fn(predictor, subspace):
     """Evaluation function of a baselines.py predictor (FieldPredictor, ObjectSpacePCA, ...)."""
     if hasattr(predictor, "rt"):
-        return _Field(predictor.rt, subspace, predictor.collider, predictor.surface_nodes)
+        return _Field(predictor.rt, subspace, predictor.collider, predictor.surface_nodes,
+                      predictor.nullspace)
     if predictor.__class__.__name__ == "SubspaceOnly":
         return _Zero(subspace)
     return _Object(predictor, subspace)
@@ -222,7 +236,7 @@ def reach_ceiling(samples: list[dict], scene, reach: float) -> dict:
 # the training choices of the evaluated checkpoint that the fields trained here copy
 # (the dense ablation, the network sizes, the configuration sweep): same recipe, quick length
 RECIPE_KEYS = ("shared_handles", "specific_decay", "val_by", "outlier_ratio", "reach_from",
-               "reach_tolerance", "reach_floor_margin")
+               "reach_tolerance", "reach_floor_margin", "loss", "reach_max")
 
 
 def model_recipe(meta: dict | None) -> dict:
@@ -258,7 +272,8 @@ def train_contact(samples, scene, fcfg, es: EvalSettings, collider: str,
     tc, _ = _train_cfg(es, recipe)
     fcfg = dataclasses.replace(fcfg, n_handles=scene.subspace.n_handles)
     res = train_field(samples, scene.mesh, scene.subspace, fcfg, tc, frame=frame,
-                      collider=scene.colliders[collider])
+                      collider=scene.colliders[collider],
+                      fixed_nodes=getattr(scene, "fixed_nodes", None))
     meta = {"reach": res.metrics["reach"], "max_displacement": res.metrics["max_displacement"],
             **res.metrics["frame_meta"]}
     return FieldRuntime(res.model, meta=meta), res.metrics
@@ -362,7 +377,7 @@ def _methods(inp: Inputs, es: EvalSettings, log):
         if name == "dense":  # the same network without W(X) (Eq. 3)
             rt, m = train_contact(inp.train, scene, dataclasses.replace(fcfg, sparse=False), es,
                                   inp.collider, inp.recipe)
-            fns[name] = _Field(rt, sub, scene.colliders[inp.collider], scene.mesh.surface_nodes)
+            fns[name] = field_fn(rt, scene, inp.collider)
         else:
             model, m = train_object(inp.train, scene, es)
             fns[name] = _Object(model, sub)
@@ -421,8 +436,7 @@ def _network_sizes(inp: Inputs, fcfg, cc: dict, es: EvalSettings, log) -> list[d
         log(f"evaluate: training contact-centric widths {widths}")
         rt, _ = train_contact(inp.train, scene, dataclasses.replace(fcfg, widths=widths), es,
                               inp.collider, inp.recipe)
-        sc = score(_Field(rt, scene.subspace, col, scene.mesh.surface_nodes),
-                   inp.heldout, scene, col)
+        sc = score(field_fn(rt, scene, inp.collider), inp.heldout, scene, col)
         sizes.append({"widths": list(widths), "source": "trained by evaluate.py",
                       **{k: sc[k] for k in keys}})
     return sizes
@@ -443,8 +457,7 @@ def _error_vs_configurations(inp: Inputs, fcfg, es: EvalSettings, log) -> dict |
         log(f"evaluate: {c} training configuration(s), {len(sel)} samples")
         rt, _ = train_contact(sel, scene, fcfg, es, inp.collider, inp.recipe)
         om, _ = train_object(sel, scene, es)
-        for name, fn in (("contact_centric", _Field(rt, scene.subspace, col,
-                                                    scene.mesh.surface_nodes)),
+        for name, fn in (("contact_centric", field_fn(rt, scene, inp.collider)),
                          ("object_space", _Object(om, scene.subspace))):
             evc[name].append(score(fn, inp.heldout, scene, col, False)["relative_error_mean"])
     return evc

@@ -346,3 +346,80 @@ def test_reach_from_validation_sets_the_checkpoint_reach():
     assert big.metrics["reach"] == v["reach"]
     with pytest.raises(DataError, match="reach_max .* below the reach's floor"):
         train_field(train, mesh, sub, fc, TrainConfig(**base, reach_max=0.025), collider_radius=0.02)
+
+
+def _projected_targets(mesh, sub, samples):
+    """The samples with targets d = P g (world), g the analytic bump: in the null space of U."""
+    from contact_deform.field.nullspace import NullSpaceOutput
+    from contact_deform.fem.solver import free_dof_mask
+
+    ns = NullSpaceOutput(sub.basis, free_dof_mask(mesh.n_nodes))
+    out = []
+    for s in samples:
+        g = s["r"].astype(np.float64) @ s["R"].T
+        out.append({**s, "r": (ns.apply(g) @ s["R"]).astype(np.float32)})
+    return out, ns
+
+
+def test_projected_loss_recovers_the_null_space_projection_of_an_analytic_field():
+    """loss: projected (whole samples, the output taken into the null space of U) fits targets
+    d = P g of the analytic bump g, and the predictor (which projects) recovers them within 5%
+    on unseen configurations and contacts; the checkpoint meta says the output is projected."""
+    mesh, sub = toy_subspace()
+    train, ns = _projected_targets(mesh, sub, synthetic_samples(mesh, sub, 4, 50, seed=1))
+    cfg = TrainConfig(**{**FAST, "shared_handles": True, "val_by": "location",
+                         "loss": "projected"})
+    res = train_field(train, mesh, sub, FieldConfig(sub.n_handles, (32, 32)), cfg)
+    assert res.metrics["frame_meta"]["projection"] == "nullspace"
+    assert res.metrics["loss"] == "projected"
+    h = res.history[-1]
+    assert {"train_node_l2", "train_edge_l2", "val_node_l2", "val_edge_l2", "val_rel_mean"} <= set(h)
+    held_out, _ = _projected_targets(mesh, sub, synthetic_samples(mesh, sub, 2, 10, seed=2))
+    rt = FieldRuntime(res.model, meta={"projection": "nullspace", "reach": res.metrics["reach"]})
+    pred = FieldPredictor(rt, sub, nullspace=ns)
+    err = rel_l2([pred.predict(s) for s in held_out], held_out)
+    print("projected held-out error", err)
+    assert err < 0.05, err
+    # a projected field's predictor needs the projector; an unknown loss is refused
+    with pytest.raises(ValueError, match="NullSpaceOutput"):
+        FieldPredictor(rt, sub)
+    with pytest.raises(Exception, match="loss"):
+        train_field(train, mesh, sub, FieldConfig(sub.n_handles, (8,)), TrainConfig(loss="nodes"))
+
+
+def test_projected_loss_terms_match_the_reports_error():
+    """_Projected.terms: node = ||P u - d||^2 / ||d||^2 with u the field at the nodes within the
+    reach (0 beyond) and P the null-space projector, edge = the same over surface-edge
+    differences -- computed here from the FieldRuntime and NullSpaceOutput directly."""
+    from contact_deform.field.features import Normalisation
+    from contact_deform.field.model import ContactField
+    from contact_deform.field.train import _Projected, surface_edges
+
+    mesh, sub = toy_subspace()
+    samples, ns = _projected_targets(mesh, sub, synthetic_samples(mesh, sub, 2, 3, seed=4))
+    cfg = TrainConfig(**{**FAST, "loss": "projected"})
+    data = build_data(samples, mesh, sub, cfg)
+    torch.manual_seed(3)
+    norm = Normalisation.fit(data.nodes.z, data.rel, data.nodes.r)
+    model = ContactField(FieldConfig(sub.n_handles, (16, 16)), norm).eval()
+    reach = 0.06
+    T = _Projected(data, mesh, sub, reach, None, norm, torch.device("cpu"))
+    with torch.no_grad():
+        node_t, edge_t = T.terms(model, range(len(samples)), torch.as_tensor(norm.r_std, dtype=torch.float32))
+    rt = FieldRuntime(model, dtype=np.float64)
+    E = surface_edges(mesh.faces)
+    W = sp.csr_matrix(sub.weights)
+    for k, s in enumerate(samples):
+        xs = sub.deform(s["q"])
+        z = (xs - s["t"]) @ s["R"]
+        live = np.linalg.norm(z, axis=1) <= reach
+        assert 0 < live.sum() < len(z)  # some nodes are cut
+        rt.prepare(sub.frames(s["q"]), s["R"], s["t"])
+        u = np.zeros_like(xs)
+        u[live] = rt.evaluate(z[live], W[live])[0] @ s["R"].T
+        e = ns.apply(u) - s["r"].astype(np.float64) @ s["R"].T
+        d = s["r"].astype(np.float64) @ s["R"].T
+        assert float(node_t[k]) == pytest.approx((e ** 2).sum() / (d ** 2).sum(), rel=2e-4)
+        de = d[E[:, 0]] - d[E[:, 1]]
+        ee = e[E[:, 0]] - e[E[:, 1]]
+        assert float(edge_t[k]) == pytest.approx((ee ** 2).sum() / (de ** 2).sum(), rel=2e-4)

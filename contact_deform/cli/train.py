@@ -3,7 +3,8 @@
     contact-deform-train --data DIR --out MODEL.pt [--config config/train.yaml]
         [--method contact_centric|dense|object_space] [--epochs N] [--width W]
         [--configurations N] [--device cpu|cuda|auto] [--seed S]
-        [--frame auto|collider|translation|contact]
+        [--frame auto|collider|translation|contact] [--loss points|projected] [--lr LR]
+        [--reach-max M] [--shared-handles] [--val-by auto|configuration|location]
 
 The exact command is stored in the checkpoint (meta.command) and in MODEL.pt.cmd.txt;
 the metrics in MODEL.pt.json.
@@ -27,7 +28,7 @@ from ..field.checkpoint import save_checkpoint
 from ..field.data import SampleSet
 from ..field.features import FRAMES
 from ..field.model import FieldConfig
-from ..field.train import REACH_FROM, VAL_BY, TrainConfig, train_field
+from ..field.train import LOSSES, REACH_FROM, VAL_BY, TrainConfig, train_field
 
 METHODS = ("contact_centric", "dense", "object_space")
 
@@ -57,6 +58,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--reach-max", type=float,
                    help="upper bound on the field's reach [m] (TrainConfig.reach_max; default: "
                         "config, none)")
+    p.add_argument("--loss", choices=LOSSES,
+                   help="points (minibatches of nodes) or projected (whole samples, the output "
+                        "taken into the null space of the subspace; TrainConfig.loss; default: "
+                        "config)")
+    p.add_argument("--lr", type=float, help="peak learning rate (TrainConfig.lr; default: config)")
     p.add_argument("--frame", choices=("auto",) + FRAMES, default="auto",
                    help="the field's frame (auto: the config's frames entry for the scene/"
                         "collider, else 'contact' for a sphere and 'collider' otherwise; "
@@ -100,7 +106,8 @@ def main(argv=None) -> int:
         over = {k: v for k, v in (("epochs", args.epochs), ("device", args.device),
                                   ("seed", args.seed), ("outlier_ratio", args.outlier_ratio),
                                   ("val_by", args.val_by), ("reach_from", args.reach_from),
-                                  ("reach_max", args.reach_max))
+                                  ("reach_max", args.reach_max), ("loss", args.loss),
+                                  ("lr", args.lr))
                 if v is not None}
         if args.shared_handles:
             over["shared_handles"] = True
@@ -141,7 +148,8 @@ def main(argv=None) -> int:
                 frame = frames_cfg.get(f"{meta['scene']}/{meta['collider']}") or \
                     field_frame(meta.get("collider_params"))
             res = train_field(chosen, scene.mesh, scene.subspace, fcfg, tcfg, frame=frame,
-                              collider=scene.colliders[meta["collider"]])
+                              collider=scene.colliders[meta["collider"]],
+                              fixed_nodes=getattr(scene, "fixed_nodes", None))
             metrics = res.metrics
             ck_meta.update(metrics=metrics, reach=metrics["reach"], **metrics["frame_meta"],
                            max_displacement=metrics["max_displacement"],

@@ -114,6 +114,9 @@ class ColliderStage:
     contact_rows: np.ndarray | None = None
     pass1: tuple | None = None  # the first (no-Jacobian) field pass, reused for dr/dz
     Rf: np.ndarray | None = None  # the field frame's rotation (None: the collider's, Eq. 2)
+    # the scene's NullSpaceOutput for a field whose output is projected (field/nullspace.py):
+    # the first pass's Un is taken into the null space of U, the correction held for the substep
+    nullspace: object = None
 
     @property
     def field_R(self) -> np.ndarray:
@@ -254,10 +257,15 @@ def _world_field(r: np.ndarray, drdz: np.ndarray | None, R: np.ndarray, s: np.nd
 
 def node_first_pass(st: ColliderStage, taper_width: float) -> int:
     """The first (no-Jacobian) pass of a tet-node field: st.Un (n + 1, 3) its world
-    displacement s R r at every live node (zero elsewhere and on the padding row n),
+    displacement s R r at every live node (zero elsewhere and on the padding row n; taken
+    into the null space of U over every node where ``st.nullspace`` is set),
     st.umax its largest |u|; the pass is kept for dr/dz (``drdz_at``). Returns the nodes
     evaluated."""
     Un, m = _node_values(st, st.nodes, st.xn, st.Wn, False, taper_width, keep=True)
+    if st.nullspace is not None and m:
+        # P u over every node (field/nullspace.py): the correction -U a is a function of this
+        # pass and held for the substep, like the field's frame (dr/dz is the local part's)
+        Un[:-1] += st.nullspace.correction(Un[:-1])
     st.Un = Un
     st.umax = float(np.sqrt(np.einsum("ij,ij->i", Un, Un).max(initial=0.0)))
     st.n_evaluated = m

@@ -98,6 +98,8 @@ class Simulator:
         self.scene = scene
         self.config = cfg = config or SimConfig.load(scene=getattr(scene, "name", None))
         self.fields = {n: (fields or {}).get(n) for n in scene.colliders}
+        self._nullspace = None  # the scene's NullSpaceOutput, built for projected fields
+        self._check_projected(cfg)
         unknown = set(fields or {}) - set(scene.colliders)
         if unknown:
             raise ConfigError(f"fields for unknown colliders {sorted(unknown)}; the scene has "
@@ -380,9 +382,30 @@ class Simulator:
             return None
         return xs, contacts, umax, nf, nit
 
+    def _check_projected(self, cfg: SimConfig) -> None:
+        """A field whose output is projected into the null space of U (its checkpoint's
+        ``projection``) needs the fields on the tet nodes, linearised: P acts on every node."""
+        if any(getattr(f, "projection", None) == "nullspace" for f in self.fields.values()) \
+                and not (cfg.field_points == "nodes" and cfg.field_linearised):
+            raise ConfigError("a null-space projected field runs on the tet nodes only: set "
+                              "field_points: nodes and field_linearised: true (found "
+                              f"{cfg.field_points!r}, {cfg.field_linearised!r})")
+
+    def _projector(self, fld):
+        """The NullSpaceOutput of this scene for a projected field, else None."""
+        if getattr(fld, "projection", None) != "nullspace":
+            return None
+        if self._nullspace is None:
+            from ..field.nullspace import NullSpaceOutput
+
+            self._nullspace = NullSpaceOutput.for_scene(self.scene)
+        return self._nullspace
+
     def _contact_stage(self, q_pred: np.ndarray, poses: dict, use_fields: bool):
         """SurfaceContact over the points a collider can reach this substep, or None."""
         cfg = self.config
+        if use_fields:  # the config may have been replaced since __init__
+            self._check_projected(cfg)
         if cfg.culling:  # a cheap first test on last frame's box, grown by this step's motion
             grow = cfg.reach_margin + float(np.abs(self.point_basis_motion(q_pred)))
             # the tet nodes' box holds the embedded surface's (barycentric combinations)
@@ -470,6 +493,7 @@ class Simulator:
         col = self.scene.colliders[name]
         st = ColliderStage(name, col, pose, fld, reach, self._limit(fld), cand)
         if fld is not None:
+            st.nullspace = self._projector(fld)
             # the field's frame: the collider's (Eq. 2), the world axes ("translation"), or
             # the "contact" frame from x_s's surface nodes near the collider at the predicted
             # state, held for the substep (features.contact_frame)

@@ -23,6 +23,7 @@ from torch import nn
 from ..errors import CheckpointError, DataError
 from .checkpoint import check_scene, field_from_blob, read_checkpoint, runtime_from, save_checkpoint
 from .model import FieldRuntime
+from .nullspace import NullSpaceOutput
 from .train import TrainConfig, resolve_device, split_groups
 
 
@@ -40,21 +41,26 @@ class FieldPredictor:
     """A contact field at all tet nodes of the scene's subspace."""
 
     def __init__(self, runtime: FieldRuntime, subspace, name: str | None = None,
-                 collider=None, surface_nodes=None):
+                 collider=None, surface_nodes=None, nullspace=None):
         """collider, surface_nodes (the tet mesh's surface node indices): what a "contact"
-        frame field's frame is built from (FieldRuntime.field_rotation)."""
+        frame field's frame is built from (FieldRuntime.field_rotation); nullspace: the
+        scene's NullSpaceOutput, for a field whose output is projected (``rt.projection``)."""
         self.rt, self.subspace = runtime, subspace
         self.name = name or ("contact_centric" if runtime.config.sparse else "dense")
         self.collider, self.surface_nodes = collider, surface_nodes
+        self.nullspace = nullspace
         if runtime.frame_from_surface and (collider is None or surface_nodes is None):
             raise ValueError("a 'contact' frame field needs its collider and the surface nodes")
+        if runtime.projection == "nullspace" and nullspace is None:
+            raise ValueError("a null-space projected field needs the scene's NullSpaceOutput")
 
     def predict(self, sample: dict) -> np.ndarray:
         q, R, t = sample["q"], np.asarray(sample["R"]), np.asarray(sample["t"])
         xs = self.subspace.deform(q)
         surf = xs[self.surface_nodes] if self.rt.frame_from_surface else None
-        return self.rt.displacement(xs, self.subspace.weights, self.subspace.frames(q), R, t,
-                                    surf, self.collider)
+        u = self.rt.displacement(xs, self.subspace.weights, self.subspace.frames(q), R, t,
+                                 surf, self.collider)
+        return self.nullspace.apply(u) if self.rt.projection == "nullspace" else u
 
 
 def object_features(subspace, q: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -197,7 +203,8 @@ def load_predictor(path, scene):
                 raise CheckpointError(f"{path}: a 'contact' frame field needs its scene's "
                                       f"collider {blob['meta'].get('collider')!r}")
             surf = scene.mesh.surface_nodes
-        return FieldPredictor(rt, scene.subspace, blob["meta"].get("method"), col, surf)
+        ns = NullSpaceOutput.for_scene(scene) if rt.projection == "nullspace" else None
+        return FieldPredictor(rt, scene.subspace, blob["meta"].get("method"), col, surf, ns)
     try:
         c = blob["config"]
         config = ObjectSpaceConfig(int(c["n_components"]), tuple(c["widths"]),

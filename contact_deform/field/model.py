@@ -27,6 +27,7 @@ from torch import nn
 from ..errors import ConfigError
 from .features import (CONTACT_MARGIN, FRAMES, UP, Normalisation, contact_frame, frame_rotation,
                        relative_frames, relative_frames_grad, surface_contact_frame)
+from .nullspace import PROJECTIONS
 
 FRAME = 1  # subspace handle kind with 12 dofs (point handles: 3); see subspace/base.py
 
@@ -222,6 +223,11 @@ class FieldRuntime:
             raise ValueError(f"frame_up must be a unit vector (3,), found {meta.get('frame_up')!r}")
         if not self.frame_margin > 0:
             raise ValueError(f"frame_margin must be > 0 [m], found {meta.get('frame_margin')!r}")
+        # "nullspace": the output is taken into the null space of the subspace basis by the
+        # caller, over every node (nullspace.py; the trainer's loss "projected")
+        self.projection = meta.get("projection")
+        if self.projection not in PROJECTIONS:
+            raise ValueError(f"projection must be one of {PROJECTIONS}, found {self.projection!r}")
         self.dtype = dtype
         nrm = model.normalisation()
         g = {k: v.detach().cpu().double().numpy() for k, v in model.state_dict().items()}

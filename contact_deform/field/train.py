@@ -25,6 +25,8 @@ from .model import ContactField, FieldConfig
 
 
 VAL_BY = ("auto", "configuration", "location")  # TrainConfig.val_by
+LOSSES = ("points", "projected")  # TrainConfig.loss
+NO_CONTACT = 1e-6  # [m] a sample whose target stays below this had no contact (as the report's)
 
 
 @dataclass
@@ -77,6 +79,14 @@ class TrainConfig:
     # one configuration), "configuration" or "location" (held-out contact locations, what
     # the evaluation's held-out samples also change).
     val_by: str = "auto"
+    # The loss: "points" (the L2 terms over minibatches of (sample, node) points, the field's
+    # output compared with the null-space target as it is) or "projected" (whole samples: the
+    # field within the reach, zero beyond, its output taken into the null space of the
+    # subspace basis, P u (nullspace.py), compared with the target at every node, each term
+    # relative to the sample's own size, the report's error). "projected" trains at a reach
+    # fixed before training, min(energy radius, reach_max); the checkpoint records
+    # projection: nullspace, and the run time and the report project its output.
+    loss: str = "points"
     seed: int = 0
     device: str = "auto"  # auto: cuda if available, else cpu
     progress: bool = True
@@ -124,6 +134,7 @@ class FieldData:
     n_samples: int = 0
     sample_weight: np.ndarray | None = None  # (S,) loss weight per sample, mean 1
     frame_meta: dict = field(default_factory=dict)  # frame, frame_up, frame_margin: checkpoint meta
+    frames: np.ndarray | None = None  # (S, 3, 3) each sample's field-frame rotation (r = d R)
 
 
 def energy_radius(dist: np.ndarray, energy: np.ndarray, share: float) -> float:
@@ -153,7 +164,7 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
     rng = np.random.default_rng(cfg.seed)
     edges = surface_edges(mesh.faces)
     n = mesh.n_nodes
-    rels, groups, cfgs, locs = [], [], [], []
+    rels, groups, cfgs, locs, rots = [], [], [], [], []
     nd, ea, eb = [], [], []
     reach_z, rmax, msq = [], 0.0, []
     for s, smp in enumerate(samples):
@@ -176,6 +187,7 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
             r = (r @ R.T) @ Rf
             R = Rf
         z = (xs - t) @ R  # Eq. 2
+        rots.append(R)
         rels.append(relative_frames(subspace.frames(q), R, t))  # Eq. 3
         cfgs.append(int(smp["config_index"]))
         locs.append(int(smp["contact_node"]))
@@ -213,7 +225,8 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
     return FieldData(np.stack(rels), W, cat(nd), cat(ea), cat(eb), groups,
                      float(max(reach_z) if reach_z else 0.0), rmax, len(rels), sw / sw.mean(),
                      frame_meta={"frame": frame} if frame != "contact" else
-                     {"frame": frame, "frame_up": list(UP), "frame_margin": CONTACT_MARGIN})
+                     {"frame": frame, "frame_up": list(UP), "frame_margin": CONTACT_MARGIN},
+                     frames=np.stack(rots))
 
 
 def split_groups(groups: np.ndarray, fraction: float, seed: int) -> np.ndarray:
@@ -354,12 +367,14 @@ REACH_FROM = ("energy", "validation")  # TrainConfig.reach_from
 
 def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainConfig,
                 log=None, frame: str = "collider", collider_radius: float = 0.0,
-                collider=None) -> TrainResult:
+                collider=None, fixed_nodes=None) -> TrainResult:
     """Train a contact field on ``samples`` (a SampleSet or any sequence of sample dicts).
     collider_radius: the collider's bounding radius about its origin [m], the least reach
     ``reach_from: validation`` may choose (with ``reach_floor_margin``); collider: the
     Collider (its radius is taken from it when given), needed by the "contact" frame.
-    metrics["frame_meta"] holds the frame's checkpoint meta (frame, frame_up, frame_margin)."""
+    metrics["frame_meta"] holds the frame's checkpoint meta (frame, frame_up, frame_margin, and
+    projection for ``loss: projected``). fixed_nodes: the scene's Dirichlet nodes (``loss:
+    projected``: P is zero there, as the ground truth is)."""
     if collider is not None:
         collider_radius = max(collider_radius, float(collider.radius))
     floor = collider_radius + cfg.reach_floor_margin
@@ -368,6 +383,11 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
                         f"the collider's radius + reach_floor_margin = {floor:.4f} m")
     if cfg.reach_from not in REACH_FROM:
         raise DataError(f"TrainConfig.reach_from must be one of {REACH_FROM}, found {cfg.reach_from!r}")
+    if cfg.loss not in LOSSES:
+        raise DataError(f"TrainConfig.loss must be one of {LOSSES}, found {cfg.loss!r}")
+    if cfg.loss == "projected":
+        return train_projected(samples, mesh, subspace, field_config, cfg, log, frame, floor,
+                               collider, fixed_nodes)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     t0 = time.perf_counter()
@@ -455,5 +475,184 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
                "reach_from": cfg.reach_from, "reach_max": cfg.reach_max, "reach_curve": curve,
                "max_displacement": data.max_displacement, "device": str(dev), "frame": frame,
                "frame_meta": data.frame_meta,
+               "seconds": time.perf_counter() - t0}
+    return TrainResult(model.cpu(), norm, history, metrics)
+
+
+class _Projected:
+    """Whole-sample tensors of ``loss: projected``: per sample, the nodes within the reach
+    (their normalised z, weight rows), the target d (n, 3) world, the frame R_f; and P's
+    factors (nullspace.py) over the free dofs."""
+
+    def __init__(self, data: FieldData, mesh, subspace, reach: float, fixed_nodes, norm, dev):
+        from ..fem.solver import free_dof_mask
+        from .nullspace import NullSpaceOutput
+
+        n = mesh.n_nodes
+        ns = NullSpaceOutput(subspace.basis, free_dof_mask(n, fixed_nodes))
+        f64 = dict(dtype=torch.float64, device=dev)
+        self.n = n
+        self.C = torch.as_tensor(ns.C.toarray(), **f64)  # (3n, D), zero rows on fixed dofs
+        self.Ginv = torch.as_tensor(ns.Ginv, **f64)
+        self.free = torch.as_tensor(1.0 - ns.fixed.reshape(-1), **f64)  # (3n,)
+        self.edges = torch.as_tensor(surface_edges(mesh.faces), dtype=torch.long, device=dev)
+        p = data.nodes  # every node of every sample (far_fraction 1), grouped by sample
+        order = np.lexsort((p.node, p.sid))
+        sid, node, z, r = p.sid[order], p.node[order], p.z[order], p.r[order]
+        S = data.n_samples
+        if len(sid) != S * n or not (node.reshape(S, n) == np.arange(n)).all():
+            raise DataError("loss 'projected' needs every node of every sample (far_fraction 1)")
+        z, r = z.reshape(S, n, 3), r.reshape(S, n, 3)
+        d = np.einsum("snj,sij->sni", r, data.frames)  # world: d = r R_f^T
+        self.d = torch.as_tensor(d, dtype=torch.float32, device=dev)
+        self.live = [np.flatnonzero(np.einsum("ij,ij->i", z[k], z[k]) <= reach * reach)
+                     for k in range(S)]
+        f32 = dict(dtype=torch.float32, device=dev)
+        self.zn = [torch.as_tensor((z[k, lv] - norm.z_mean) / norm.z_std, **f32)
+                   for k, lv in enumerate(self.live)]
+        self.fn = torch.as_tensor((data.rel - norm.rel_mean) / norm.rel_std, **f32)
+        self.W = torch.as_tensor(data.W, **f32)
+        self.Rf = torch.as_tensor(data.frames, **f32)
+        self.live_t = [torch.as_tensor(lv, dtype=torch.long, device=dev) for lv in self.live]
+        dd = self.d.double()
+        ea, eb = self.edges[:, 0], self.edges[:, 1]
+        self.dn2 = (dd ** 2).sum(dim=(1, 2))  # (S,) ||d||^2
+        self.de2 = ((dd[:, ea] - dd[:, eb]) ** 2).sum(dim=(1, 2))  # over the surface edges
+        # the samples the collider touched (as the report counts them: evaluate.NO_CONTACT)
+        self.has = (self.d.abs().amax(dim=(1, 2)) > NO_CONTACT).cpu().numpy()
+
+    def terms(self, model: ContactField, ids, r_std) -> tuple[torch.Tensor, torch.Tensor]:
+        """(node (B,), edge (B,)) relative squared errors of P u for the samples ``ids``."""
+        ids = list(ids)
+        zn = torch.cat([self.zn[k] for k in ids])
+        sid = torch.cat([torch.full((len(self.live[k]),), j, dtype=torch.long)
+                         for j, k in enumerate(ids)]).to(zn.device)
+        idx = torch.as_tensor(np.asarray(ids), dtype=torch.long, device=zn.device)
+        node = torch.cat([self.live_t[k] for k in ids])
+        r = model.forward_normalised(zn, self.fn[idx][sid], self.W[node]) * r_std  # field frame
+        u_pts = torch.einsum("pj,pij->pi", r, self.Rf[idx][sid])  # world, u = r R_f^T
+        B = len(ids)
+        u = torch.zeros(B * self.n, 3, dtype=torch.float64, device=zn.device)
+        u = u.index_put((sid * self.n + node,), u_pts.double()).reshape(B, 3 * self.n)
+        a = (u @ self.C) @ self.Ginv  # (B, D) = (U^T U)^+ U^T u (Ginv symmetric)
+        pu = ((u - a @ self.C.T) * self.free).reshape(B, self.n, 3)  # P u
+        d = self.d[idx].double()
+        e = pu - d
+        ea, eb = self.edges[:, 0], self.edges[:, 1]
+        node_t = (e ** 2).sum(dim=(1, 2)) / self.dn2[idx].clamp_min(1e-30)
+        edge_t = ((e[:, ea] - e[:, eb]) ** 2).sum(dim=(1, 2)) / self.de2[idx].clamp_min(1e-30)
+        return node_t, edge_t
+
+
+def train_projected(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainConfig,
+                    log, frame: str, floor: float, collider, fixed_nodes) -> TrainResult:
+    """``loss: projected`` (TrainConfig.loss): whole samples, the field's output taken into
+    the null space of U (nullspace.py, Sec. 4.3), each sample's node and surface-edge terms
+    relative to its own size (node: ||P u - d||^2 / ||d||^2, the report's error squared; edge:
+    the same over the surface edges' differences, Sec. 4.1), both logged. The reach is fixed
+    before training (the energy radius, capped by reach_max); validation and early stopping
+    on the validation samples' mean relative error, as the report measures it."""
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    t0 = time.perf_counter()
+    dev = resolve_device(cfg.device)
+    samples = drop_outliers(samples, cfg.outlier_ratio, log)
+    if field_config.n_handles != subspace.n_handles:
+        field_config = dataclasses.replace(field_config, n_handles=subspace.n_handles)
+    data = build_data(samples, mesh, subspace, dataclasses.replace(cfg, far_fraction=1.0),
+                      frame, collider)
+    reach = data.reach if cfg.reach_max is None else min(data.reach, float(cfg.reach_max))
+    reach = max(reach, floor)
+    val_s = split_groups(data.groups, cfg.val_fraction, cfg.seed)
+    trn = data.nodes.sid
+    tr_mask = ~val_s
+    norm = Normalisation.fit(data.nodes.z[tr_mask[trn]], data.rel[tr_mask], data.nodes.r[tr_mask[trn]],
+                             subspace.kinds if cfg.shared_handles else None)
+    model = ContactField(field_config, norm).to(dev)
+    if cfg.shared_handles:
+        model.add_shared_block()
+    T = _Projected(data, mesh, subspace, reach, fixed_nodes, norm, dev)
+    r_std = torch.as_tensor(norm.r_std, dtype=torch.float32, device=dev)
+    tr_ids = np.flatnonzero(tr_mask & T.has)
+    va_ids = np.flatnonzero(val_s & T.has)
+    if not len(tr_ids):
+        raise DataError("loss 'projected': no training sample with contact")
+    mean_live = max(1.0, float(np.mean([len(T.live[k]) for k in tr_ids])))
+    per_step = max(1, int(round(cfg.batch_size / mean_live)))  # samples per step
+    steps = max(1, math.ceil(len(tr_ids) / per_step))
+    if cfg.max_steps_per_epoch:
+        steps = min(steps, cfg.max_steps_per_epoch)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+
+    def split_error(ids) -> dict:
+        if not len(ids):
+            return None
+        nt, et = [], []
+        with torch.no_grad():
+            for i0 in range(0, len(ids), per_step):
+                a, b = T.terms(model, ids[i0:i0 + per_step], r_std)
+                nt.append(a)
+                et.append(b)
+        nt, et = torch.cat(nt), torch.cat(et)
+        node, edge = float(nt.mean()), float(et.mean())
+        return {"node_l2": node, "edge_l2": edge, "total": node + cfg.edge_weight * edge,
+                "rel_mean": float(torch.sqrt(nt).mean()),
+                "rel_l2": float(torch.sqrt((nt * T.dn2[ids]).sum() / T.dn2[ids].sum()))}
+
+    best, best_state, best_epoch, history = math.inf, None, -1, []
+    bar = range(cfg.epochs)
+    if cfg.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(bar, desc="train (projected)", unit="epoch")
+    for epoch in bar:
+        lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * epoch / max(cfg.epochs, 1)))
+        for g in opt.param_groups:
+            g["lr"] = lr
+        model.train()
+        perm = rng.permutation(tr_ids)
+        sums = {"node_l2": 0.0, "edge_l2": 0.0, "total": 0.0}
+        for k in range(steps):
+            ids = perm[(k * per_step) % len(perm):][:per_step]
+            nt, et = T.terms(model, ids, r_std)
+            node_l2, edge_l2 = nt.mean(), et.mean()
+            loss = node_l2 + cfg.edge_weight * edge_l2
+            if cfg.shared_handles and cfg.specific_decay > 0:
+                loss = loss + cfg.specific_decay * (model.handle_weight ** 2).sum()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            for key, v in (("node_l2", node_l2), ("edge_l2", edge_l2),
+                           ("total", node_l2 + cfg.edge_weight * edge_l2)):
+                sums[key] += float(v.detach()) / steps
+        model.eval()
+        rec = {"epoch": epoch, "lr": lr, **{f"train_{k}": v for k, v in sums.items()}}
+        ve = split_error(va_ids)
+        if ve is not None:
+            rec.update({f"val_{k}": v for k, v in ve.items()})
+        score = rec["val_rel_mean"] if ve is not None else rec["train_total"]
+        history.append(rec)
+        if score < best:
+            best, best_epoch = score, epoch
+            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        if cfg.progress:
+            bar.set_postfix(node=f"{sums['node_l2']:.3g}", edge=f"{sums['edge_l2']:.3g}",
+                            val=f"{rec.get('val_rel_mean', float('nan')):.3g}")
+        if log is not None:
+            log(rec)
+        if epoch - best_epoch >= cfg.patience:
+            break
+    model.load_state_dict(best_state)
+    model.fold_shared_block()
+    model.eval()
+    meta = {**data.frame_meta, "projection": "nullspace"}
+    metrics = {"best_epoch": best_epoch, "epochs_run": len(history), "loss": "projected",
+               "train": split_error(tr_ids), "val": split_error(va_ids),
+               "n_samples": data.n_samples, "n_train_samples": int(tr_mask.sum()),
+               "n_val_samples": int(val_s.sum()), "samples_per_step": per_step,
+               "mean_points_per_sample": mean_live, "reach": float(reach),
+               "reach_energy_radius": data.reach, "reach_from": "fixed (loss projected)",
+               "reach_max": cfg.reach_max, "max_displacement": data.max_displacement,
+               "device": str(dev), "frame": frame, "frame_meta": meta,
                "seconds": time.perf_counter() - t0}
     return TrainResult(model.cpu(), norm, history, metrics)
