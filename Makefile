@@ -31,13 +31,13 @@ demo: $(STAMP)
 # The shipped fields (contact_deform/models/<scene>_<collider>.pt), from scratch: FEM samples
 # into data/full/ (resumable), then training. About 3 h on one core (measured, shared machine). Each .pt has its
 # commands beside it (.cmd.txt). GEN_<name> are the generator flags each model was made with.
-TRAIN_jelly_sphere := --shared-handles --val-by location
+TRAIN_jelly_sphere := --shared-handles --val-by location --loss projected --depth-input --lr 0.003 --reach-max 0.07
 GEN_jelly_sphere := --scene jelly --collider sphere --configurations 5 --locations 48 --rotations 2 --depths 3 --jobs 2
 GEN_jelly_star := --scene jelly --collider star --configurations 5 --locations 16 --rotations 2 --depths 3
 # duck + sphere: 120 contact locations on one configuration (a location whose handles saw no
 # training contact is what the held-out samples test; at the same FEM budget, 3 x 40 gave
 # 0.856 held out, 1 x 120 0.802), the shared first-layer block, validation by location
-TRAIN_duck_sphere := --shared-handles --val-by location --frame translation
+TRAIN_duck_sphere := --shared-handles --val-by location --frame translation --loss projected --depth-input --lr 0.003 --reach-max 0.04
 GEN_duck_sphere := --scene duck --collider sphere --configurations 1 --locations 120 --rotations 1 --depths 2 --jobs 2
 TRAIN_duck_fingertip := --shared-handles --val-by location
 GEN_duck_fingertip := --scene duck --collider fingertip --configurations 3 --locations 40 --rotations 1 --depths 2

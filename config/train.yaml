@@ -4,6 +4,7 @@ field:
   widths: [64, 64]
   activation: tanh
   sparse: true          # Eq. 4, W(X) = diag(U(X)); false = the dense ablation (Eq. 3)
+  depth_input: false    # the press depth as a 4th input (ours; --depth-input)
 train:
   epochs: 200
   batch_size: 4096      # points per step (nodes + 2 x edge pairs)
@@ -32,6 +33,7 @@ train:
   patience: 30
   max_steps_per_epoch: 100  # an epoch: a random subset of <= 100 steps (~18 ms each on CPU at 4096)
   min_steps_per_epoch: 20  # small data sets: several passes per epoch
+  loss: points          # points | projected (whole samples, output in the null space of U; --loss)
   seed: 0
   device: auto          # cuda if available, else cpu
   progress: true

@@ -91,14 +91,15 @@ class _Field:
     def __call__(self, s):
         q, t = s["q"], np.asarray(s["t"])
         xs = self.sub.deform(q)
-        surf = xs[self.surface_nodes] if self.rt.frame_from_surface else None
-        # the field's frame (features.py)
+        surf = xs[self.surface_nodes] if self.rt.needs_surface else None
+        # the field's frame and depth input (features.py)
         R = self.rt.field_rotation(np.asarray(s["R"]), t, surf, self.collider)
+        depth = self.rt.field_depth(np.asarray(s["R"]), t, surf, self.collider)
         z = (xs - t) @ R  # collider frame (Eq. 2)
         live = np.flatnonzero(np.einsum("ij,ij->i", z, z) <= self.reach ** 2)
         u = np.zeros_like(xs)
         if len(live):
-            self.rt.prepare(self.sub.frames(q), R, t)
+            self.rt.prepare(self.sub.frames(q), R, t, depth)
             r, _ = self.rt.evaluate(z[live], self.W[live])
             u[live] = r @ R.T
             if self.nullspace is not None:

@@ -519,3 +519,31 @@ def test_contact_frame_field_is_prepared_in_the_frame_of_the_predicted_surface(p
         np.testing.assert_allclose(seen[-1], ref, atol=1e-12)
         np.testing.assert_allclose(st.field_R, ref, atol=1e-12)
         assert st.Rf[:, 2] @ np.array(e3) > 1.0 - tol  # minus the face's outward normal
+
+
+@pytest.mark.parametrize("points", ["nodes", "surface"])
+def test_depth_input_field_is_prepared_with_the_press_depth_of_the_predicted_surface(points):
+    """A field with the depth input (FieldConfig.depth_input) gets, each substep, the press
+    depth of the collider into the subspace surface nodes at the predicted state."""
+    import torch
+
+    from contact_deform.field.features import Normalisation, press_depth
+    from contact_deform.field.model import ContactField, FieldConfig, FieldRuntime
+
+    torch.manual_seed(0)
+    nrm = Normalisation(np.array([0, 0, 0, 0.01]), np.array([0.02, 0.02, 0.02, 0.005]),
+                        np.zeros((8, 12)), np.ones((8, 12)), np.full(3, 0.002))
+    rt = FieldRuntime(ContactField(FieldConfig(8, (8, 8), depth_input=True), nrm),
+                      dtype=np.float64, meta={"reach": 0.04, "max_displacement": 0.004})
+    seen = []
+    prepare = rt.prepare
+    rt.prepare = lambda F, R, t, depth=None: (seen.append(depth), prepare(F, R, t, depth))[1]
+    for t in ([0.0, 0.0, 0.076], [0.056, 0.0, 0.03], [0.005, -0.004, 0.074]):
+        pose = Pose(axis_angle_to_matrix([0.2, 0.1, 0.4]), t)
+        sim, contact, q = _stage(points, rt, pose)
+        nodes = (sim._B_nodes @ q + sim._o_nodes).reshape(-1, 3)
+        ref = press_depth(sim.scene.colliders["ball"], pose.R, pose.t,
+                          nodes[sim.scene.mesh.surface_nodes])
+        assert ref > 0.0  # the ball is pressed in
+        assert seen[-1] == pytest.approx(ref, abs=1e-12)
+        assert rt.depth == pytest.approx(ref, abs=1e-12)

@@ -529,3 +529,120 @@ def test_shared_means_pool_every_handle_of_one_kind():
     np.testing.assert_allclose(nrm.rel_mean, m)
     np.testing.assert_allclose(Normalisation.fit(rng.normal(size=(20, 3)), rel,
                                                  rng.normal(size=(20, 3))).rel_mean, rel.mean(0))
+
+
+def _depth_field(H, seed=0):
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    nrm = Normalisation(np.append(rng.normal(size=3) * 0.1, 0.01),
+                        np.append(rng.uniform(0.05, 0.2, 3), 0.005),
+                        rng.normal(size=(H, 12)), rng.uniform(0.5, 2, (H, 12)),
+                        np.array([0.01, 0.02, 0.03]))
+    m = ContactField(FieldConfig(H, (16, 12), depth_input=True), nrm)
+    with torch.no_grad():
+        for p in m.parameters():
+            p.mul_(3.0)
+    return m
+
+
+def test_depth_input_field_folds_the_depth_into_the_bias_and_keeps_its_gradients(tmp_path):
+    """FieldConfig.depth_input: the runtime with prepare(..., depth) equals the network on
+    [z ; depth]; dr/dz and dr/dq match finite differences with the depth held; prepare
+    refuses a missing depth; the checkpoint round trip keeps it; a 3-input normalisation is
+    refused for a 4-input network."""
+    from contact_deform.errors import ConfigError
+
+    mesh, sub = toy_subspace()
+    m = _depth_field(sub.n_handles)
+    rng = np.random.default_rng(5)
+    q = sub.rest_state() + rng.normal(size=sub.n_dof) * 0.02
+    R, t = pose()
+    z = (sub.deform(q) - t) @ R
+    rel = relative_frames(sub.frames(q), R, t)
+    rt = FieldRuntime(m, dtype=np.float64)
+    assert rt.depth_input and rt.needs_surface
+    outs = []
+    for depth in (0.004, 0.012):
+        zd = np.hstack([z, np.full((len(z), 1), depth)])
+        with torch.no_grad():
+            ref = m.double()(torch.tensor(zd), torch.tensor(rel),
+                             torch.tensor(sub.weights.toarray())).numpy()
+            m.float()
+        rt.prepare(sub.frames(q), R, t, depth)
+        r, drdz = rt.evaluate(z, sub.weights, grad=True)
+        np.testing.assert_allclose(r, ref, atol=1e-6 * np.abs(ref).max(), rtol=0)
+        eps = 1e-6
+        fd = np.stack([(rt.evaluate(z + eps * e, sub.weights)[0] - rt.evaluate(z - eps * e, sub.weights)[0])
+                       / (2 * eps) for e in np.eye(3)], axis=-1)
+        np.testing.assert_allclose(drdz, fd, atol=1e-7 * np.abs(fd).max() + 1e-9)
+        outs.append(r)
+    assert np.abs(outs[0] - outs[1]).max() > 1e-3 * np.abs(outs[0]).max()  # the depth matters
+    # dr/dq with the depth held
+    def f(qq):
+        rt.prepare(sub.frames(qq), R, t, 0.012)
+        return rt.evaluate((sub.deform(qq) - t) @ R, sub.weights)[0]
+    eps = 1e-6
+    Jfd = np.stack([(f(q + eps * e) - f(q - eps * e)) / (2 * eps) for e in np.eye(sub.n_dof)], -1)
+    f(q)
+    np.testing.assert_allclose(rt.jacobian_q(sub.basis, sub), Jfd, atol=1e-7 * np.abs(Jfd).max())
+    with pytest.raises(ValueError, match="depth"):
+        rt.prepare(sub.frames(q), R, t)
+    # checkpoint round trip
+    path = save_checkpoint(tmp_path / "d.pt", m, m.config, m.normalisation(), _meta())
+    rt2 = load_field(path, dtype=np.float64)
+    assert rt2.depth_input
+    rt2.prepare(sub.frames(q), R, t, 0.012)
+    np.testing.assert_allclose(rt2.evaluate(z, sub.weights)[0], outs[1], atol=1e-6 * np.abs(outs[1]).max())
+    nrm3 = Normalisation(np.zeros(3), np.ones(3), np.zeros((sub.n_handles, 12)),
+                         np.ones((sub.n_handles, 12)), np.ones(3))
+    with pytest.raises(ConfigError, match="point inputs"):
+        ContactField(FieldConfig(sub.n_handles, (4,), depth_input=True), nrm3)
+
+
+def test_press_depth_is_minus_the_least_sdf_of_the_surface_nodes():
+    from contact_deform.colliders import Sphere
+    from contact_deform.field.features import press_depth
+
+    g = np.linspace(-0.03, 0.03, 13)
+    X, Y = np.meshgrid(g, g)
+    plane = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], 1)  # a grid on z = 0
+    ball = Sphere(0.02)
+    for h in (0.015, 0.02, 0.026):  # centre height: 5 mm in, touching, 6 mm clear
+        assert press_depth(ball, np.eye(3), np.array([0.0, 0.0, h]), plane) == pytest.approx(0.02 - h, abs=1e-12)
+    R = axis_angle_to_matrix([0.3, -0.2, 0.5])  # a sphere's rotation changes nothing
+    assert press_depth(ball, R, np.array([0.0, 0.0, 0.015]), plane) == pytest.approx(0.005, abs=1e-12)
+    assert press_depth(ball, np.eye(3), np.zeros(3), np.zeros((0, 3))) == 0.0
+
+
+def test_training_points_carry_their_samples_depth():
+    """with_depth_input: [z ; depth] per point, the depth of the point's sample (press_depth of
+    x_s's surface nodes); fit_normalisation appends the depth's mean and std."""
+    from contact_deform.colliders import Sphere
+    from contact_deform.field.features import press_depth
+    from contact_deform.field.train import TrainConfig, build_data, fit_normalisation, with_depth_input
+
+    mesh, sub = toy_subspace(shape=(6, 3, 3))
+    ball = Sphere(0.03)
+    rng = np.random.default_rng(6)
+    samples = []
+    for k in range(4):
+        q = sub.rest_state() + rng.normal(size=sub.n_dof) * 0.002
+        xs = sub.deform(q)
+        node = int(mesh.surface_nodes[k * 7])
+        t = xs[node] + np.array([0.0, 0.0, 0.02 + 0.003 * k])
+        samples.append(dict(q=q, R=np.eye(3), t=t, r=np.zeros((mesh.n_nodes, 3), np.float32),
+                            depth=0.01, contact_node=node, config_index=k, index=k))
+    cfg = TrainConfig(progress=False)
+    with pytest.raises(DataError, match="collider"):
+        with_depth_input(build_data(samples, mesh, sub, cfg))
+    data = with_depth_input(build_data(samples, mesh, sub, cfg, "collider", ball))
+    assert data.nodes.z.shape[1] == 4 and data.edges_a.z.shape[1] == 4
+    for k, s in enumerate(samples):
+        ref = press_depth(ball, np.eye(3), s["t"], sub.deform(s["q"])[mesh.surface_nodes])
+        assert data.depth[k] == pytest.approx(ref, abs=1e-12)
+        np.testing.assert_allclose(data.nodes.z[data.nodes.sid == k, 3], ref, atol=0)
+    assert len(np.unique(np.round(data.depth, 9))) == 4
+    mask = np.ones(len(samples), bool)
+    norm = fit_normalisation(data, mask)
+    assert norm.z_mean.shape == (4,) and norm.z_mean[3] == pytest.approx(data.nodes.z[:, 3].mean())
+    assert norm.z_std[3] == pytest.approx(data.nodes.z[:, 3].std())

@@ -2,7 +2,6 @@
 the projector against a dense reference, its use by the report and by the simulator."""
 import numpy as np
 import pytest
-import scipy.sparse as sp
 import torch
 
 from contact_deform.dynamics.contact import RadialField

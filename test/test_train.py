@@ -255,6 +255,18 @@ def test_cli_trains_from_a_sample_directory_and_records_the_command(tmp_path, mo
                      "--no-progress"]) == code
         assert out.exists() == (code == 0)
     assert load_field(tmp_path / "f_translation.pt", scene).frame == "translation"
+    # the projected loss with the depth input: the checkpoint says both, and its reach is the
+    # fixed one (the energy radius capped by --reach-max)
+    argv = ["--data", str(data), "--out", str(tmp_path / "p.pt"), "--epochs", "2", "--loss",
+            "projected", "--depth-input", "--lr", "0.003", "--reach-max", "0.05", "--no-progress"]
+    assert main(argv) == 0
+    rp = load_field(tmp_path / "p.pt", scene)
+    assert rp.projection == "nullspace" and rp.depth_input and rp.config.depth_input
+    assert rp.meta["train_config"]["loss"] == "projected" and rp.meta["train_config"]["lr"] == 0.003
+    assert rp.reach == pytest.approx(min(0.05, rp.meta["metrics"]["reach_energy_radius"]))
+    with pytest.raises(SystemExit):
+        main(["--data", str(data), "--out", str(tmp_path / "b.pt"), "--loss", "whole"])
+    assert not (tmp_path / "b.pt").exists()
     scene.digest = lambda: "beef"  # the scene changed since the samples were made
     assert main(["--data", str(data), "--out", str(tmp_path / "x.pt"), "--no-progress"]) == 2
     assert not (tmp_path / "x.pt").exists()

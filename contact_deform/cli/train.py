@@ -3,7 +3,7 @@
     contact-deform-train --data DIR --out MODEL.pt [--config config/train.yaml]
         [--method contact_centric|dense|object_space] [--epochs N] [--width W]
         [--configurations N] [--device cpu|cuda|auto] [--seed S]
-        [--frame auto|collider|translation|contact] [--loss points|projected] [--lr LR]
+        [--frame auto|collider|translation|contact] [--loss points|projected] [--depth-input] [--lr LR]
         [--reach-max M] [--shared-handles] [--val-by auto|configuration|location]
 
 The exact command is stored in the checkpoint (meta.command) and in MODEL.pt.cmd.txt;
@@ -62,6 +62,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="points (minibatches of nodes) or projected (whole samples, the output "
                         "taken into the null space of the subspace; TrainConfig.loss; default: "
                         "config)")
+    p.add_argument("--depth-input", action="store_true",
+                   help="give the field the press depth as a 4th input (FieldConfig.depth_input)")
     p.add_argument("--lr", type=float, help="peak learning rate (TrainConfig.lr; default: config)")
     p.add_argument("--frame", choices=("auto",) + FRAMES, default="auto",
                    help="the field's frame (auto: the config's frames entry for the scene/"
@@ -119,6 +121,8 @@ def main(argv=None) -> int:
             ocfg = dataclasses.replace(ocfg, widths=(args.width,) * len(ocfg.widths))
         if args.method == "dense":
             fcfg = dataclasses.replace(fcfg, sparse=False)
+        if args.depth_input:
+            fcfg = dataclasses.replace(fcfg, depth_input=True)
 
         samples = SampleSet(args.data)
         meta = samples.meta

@@ -498,16 +498,25 @@ class Simulator:
             # the "contact" frame from x_s's surface nodes near the collider at the predicted
             # state, held for the substep (features.contact_frame)
             fr = getattr(fld, "field_rotation", None)
-            if getattr(fld, "frame_from_surface", False):
+            surf = None
+            if getattr(fld, "needs_surface", False):
                 # only surface nodes within radius + the weights' cutoff carry weight
-                # (features.surface_contact_frame); within reach when reach covers that
+                # (features.surface_contact_frame), and the depth's minimum of phi is near
+                # the collider; within reach when reach covers that
                 sn = self._surf_nodes
-                if in_reach is not None and reach >= col.radius + CONTACT_CUTOFF * fld.frame_margin:
+                margin = getattr(fld, "frame_margin", 0.0)
+                if in_reach is not None and reach >= col.radius + CONTACT_CUTOFF * margin:
                     sn = np.flatnonzero(in_reach & self._surf_mask)
-                st.Rf = np.asarray(fr(pose.R, pose.t, nodes[sn], col))
+                surf = nodes[sn]
+            if getattr(fld, "frame_from_surface", False):
+                st.Rf = np.asarray(fr(pose.R, pose.t, surf, col))
             else:
                 st.Rf = np.asarray(fr(pose.R), float) if callable(fr) else pose.R
-            fld.prepare(frames, st.Rf, pose.t)
+            if getattr(fld, "depth_input", False):
+                # the press depth into x_s at the predicted state, held for the substep
+                fld.prepare(frames, st.Rf, pose.t, fld.field_depth(pose.R, pose.t, surf, col))
+            else:
+                fld.prepare(frames, st.Rf, pose.t)
         return st
 
     def _contact_stage_nodes(self, q_pred: np.ndarray, poses: dict, use_fields: bool,

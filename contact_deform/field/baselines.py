@@ -49,15 +49,16 @@ class FieldPredictor:
         self.name = name or ("contact_centric" if runtime.config.sparse else "dense")
         self.collider, self.surface_nodes = collider, surface_nodes
         self.nullspace = nullspace
-        if runtime.frame_from_surface and (collider is None or surface_nodes is None):
-            raise ValueError("a 'contact' frame field needs its collider and the surface nodes")
+        if runtime.needs_surface and (collider is None or surface_nodes is None):
+            raise ValueError("a 'contact' frame field, or one with the depth input, needs its "
+                             "collider and the surface nodes")
         if runtime.projection == "nullspace" and nullspace is None:
             raise ValueError("a null-space projected field needs the scene's NullSpaceOutput")
 
     def predict(self, sample: dict) -> np.ndarray:
         q, R, t = sample["q"], np.asarray(sample["R"]), np.asarray(sample["t"])
         xs = self.subspace.deform(q)
-        surf = xs[self.surface_nodes] if self.rt.frame_from_surface else None
+        surf = xs[self.surface_nodes] if self.rt.needs_surface else None
         u = self.rt.displacement(xs, self.subspace.weights, self.subspace.frames(q), R, t,
                                  surf, self.collider)
         return self.nullspace.apply(u) if self.rt.projection == "nullspace" else u
@@ -197,11 +198,12 @@ def load_predictor(path, scene):
     if blob["kind"] == "contact_field":
         rt = runtime_from(field_from_blob(blob, path), blob["meta"], path, np.float32)
         col, surf = None, None
-        if rt.frame_from_surface:  # its frame is built from the collider and x_s's surface
+        if rt.needs_surface:  # its frame or depth is built from the collider and x_s's surface
             col = getattr(scene, "colliders", {}).get(blob["meta"].get("collider"))
             if col is None:
-                raise CheckpointError(f"{path}: a 'contact' frame field needs its scene's "
-                                      f"collider {blob['meta'].get('collider')!r}")
+                raise CheckpointError(f"{path}: a 'contact' frame field, or one with the depth "
+                                      f"input, needs its scene's collider "
+                                      f"{blob['meta'].get('collider')!r}")
             surf = scene.mesh.surface_nodes
         ns = NullSpaceOutput.for_scene(scene) if rt.projection == "nullspace" else None
         return FieldPredictor(rt, scene.subspace, blob["meta"].get("method"), col, surf, ns)

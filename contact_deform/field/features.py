@@ -8,6 +8,8 @@
 """
 from __future__ import annotations
 
+import dataclasses
+
 import math
 from dataclasses import dataclass
 
@@ -154,6 +156,20 @@ def surface_contact_frame(collider, R: np.ndarray, t: np.ndarray, points: np.nda
     return contact_frame(surface_contact_direction(collider, R, t, points, margin), up)
 
 
+def press_depth(collider, R: np.ndarray, t: np.ndarray, points) -> float:
+    """The press depth [m]: -min phi of ``collider`` at pose (R, t) over the object's surface
+    nodes ``points`` (k, 3) world (of x_s, the subspace state, as every other input of the
+    field): the sample's depth as the generator measures it (sampling.place_collider),
+    negative before touch (the clearance). 0 when no point is given (nothing in reach).
+    Our input, not the paper's (FieldConfig.depth_input): with few handles, a node's z alone
+    does not tell how deep the surface above it was pressed."""
+    if points is None or len(points) == 0:
+        return 0.0
+    phi, _ = collider.sdf_world(Pose(np.asarray(R, np.float64), np.asarray(t, np.float64)),
+                                np.asarray(points, np.float64))
+    return -float(np.min(phi))
+
+
 def collider_points(x: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """(k, 3) z = R^T (x - t): world points x (k, 3) in the collider frame (Eq. 2)."""
     return (np.asarray(x) - t) @ R
@@ -246,7 +262,9 @@ def shared_means(rel: np.ndarray, kinds: np.ndarray) -> np.ndarray:
 class Normalisation:
     """Input / output scaling (saved in the checkpoint; see ``fit``).
 
-    z_mean, z_std:     (3,) collider-frame point centre (0) and isotropic contact scale [m]
+    z_mean, z_std:     (3,) collider-frame point centre (0) and isotropic contact scale [m];
+                       (4,) for a field with the press depth as input (its mean and std
+                       appended: ``with_depth``)
     rel_mean, rel_std: (H, 12) relative-frame means per handle and entry; scales pooled
                        per block (one for all A entries, one for all t entries)
     r_std:             (3,) output scale [m]; the output mean is fixed at 0 so that the
@@ -272,6 +290,15 @@ class Normalisation:
         rel = np.asarray(rel, np.float64)
         mean = rel.mean(axis=0) if kinds is None else shared_means(rel, kinds)
         return cls(np.zeros(3), contact_scale(z, r), mean, _block_std(rel), r_rms)
+
+    def with_depth(self, depth: np.ndarray) -> "Normalisation":
+        """This normalisation with the press depth's mean and std (over ``depth``, one value
+        per training point) appended to z's (a 4th input, FieldConfig.depth_input)."""
+        d = np.asarray(depth, np.float64).reshape(-1)
+        sd = float(d.std()) if len(d) else 0.0
+        return dataclasses.replace(
+            self, z_mean=np.append(np.asarray(self.z_mean)[:3], float(d.mean()) if len(d) else 0.0),
+            z_std=np.append(np.asarray(self.z_std)[:3], sd if sd > 1e-9 else 1e-3))
 
     def to_dict(self) -> dict:
         return {k: np.asarray(getattr(self, k), np.float64).tolist() for k in

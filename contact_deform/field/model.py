@@ -26,7 +26,7 @@ from torch import nn
 
 from ..errors import ConfigError
 from .features import (CONTACT_MARGIN, FRAMES, UP, Normalisation, contact_frame, frame_rotation,
-                       relative_frames, relative_frames_grad, surface_contact_frame)
+                       press_depth, relative_frames, relative_frames_grad, surface_contact_frame)
 from .nullspace import PROJECTIONS
 
 FRAME = 1  # subspace handle kind with 12 dofs (point handles: 3); see subspace/base.py
@@ -40,6 +40,10 @@ class FieldConfig:
     widths: tuple[int, ...] = (64, 64)  # hidden layer widths (Sec. 4.1: 2 layers)
     activation: str = "tanh"
     sparse: bool = True  # Eq. 4 (W(X) = diag(U(X))); False: dense ablation, Eq. 3
+    # the press depth (features.press_depth, one value per collider and frame) as a 4th input
+    # beside z: our addition, not the paper's; constant over a frame, so the run time folds
+    # it into the first layer's bias and it costs nothing per point
+    depth_input: bool = False
 
     def __post_init__(self) -> None:
         self.widths = tuple(int(w) for w in self.widths)
@@ -58,7 +62,7 @@ class ContactField(nn.Module):
         super().__init__()
         self.config = config
         H, w0 = config.n_handles, config.widths[0]
-        self.z_layer = nn.Linear(3, w0)
+        self.z_layer = nn.Linear(3 + int(config.depth_input), w0)  # [z ; depth]
         # handle blocks A_h (H, 12, w0): a point's first-layer handle input is
         # sum_h w_h(X) f_h A_h; one handle at a time carries the weight when sparse
         fan = 12.0 if config.sparse else 12.0 * H
@@ -67,7 +71,8 @@ class ContactField(nn.Module):
         self.hidden = nn.ModuleList(
             nn.Linear(a, b) for a, b in zip(config.widths[:-1], config.widths[1:]))
         self.out = nn.Linear(config.widths[-1], 3)
-        norm = norm or Normalisation(np.zeros(3), np.ones(3), np.zeros((H, 12)),
+        nz = 3 + int(config.depth_input)
+        norm = norm or Normalisation(np.zeros(nz), np.ones(nz), np.zeros((H, 12)),
                                      np.ones((H, 12)), np.ones(3))
         self.set_normalisation(norm)
 
@@ -76,6 +81,10 @@ class ContactField(nn.Module):
         if norm.rel_mean.shape != (H, 12):
             raise ConfigError(f"normalisation for {norm.rel_mean.shape[0]} handles, "
                               f"network has {H}")
+        nz = 3 + int(self.config.depth_input)
+        if np.asarray(norm.z_mean).shape != (nz,) or np.asarray(norm.z_std).shape != (nz,):
+            raise ConfigError(f"normalisation for {np.asarray(norm.z_mean).shape} point inputs, "
+                              f"network takes {nz} (depth_input={self.config.depth_input})")
         for k in ("z_mean", "z_std", "rel_mean", "rel_std", "r_std"):
             t = torch.as_tensor(np.asarray(getattr(norm, k)), dtype=torch.float32)
             if hasattr(self, k):
@@ -92,8 +101,9 @@ class ContactField(nn.Module):
 
     def forward_normalised(self, zn: torch.Tensor, fn: torch.Tensor,
                            W: torch.Tensor | None) -> torch.Tensor:
-        """The plain (dense-input) network: zn (B,3), fn (B,H,12) or (H,12) normalised,
-        W (B,H) -> normalised output (B,3). Input [zn, w_h fn_h for all h] (Eq. 4)."""
+        """The plain (dense-input) network: zn (B,3) (B,4 with the depth input), fn (B,H,12)
+        or (H,12) normalised, W (B,H) -> normalised output (B,3). Input [zn, w_h fn_h for all
+        h] (Eq. 4)."""
         H, w0 = self.config.n_handles, self.config.widths[0]
         if fn.dim() == 2:
             fn = fn.expand(zn.shape[0], H, 12)
@@ -233,8 +243,12 @@ class FieldRuntime:
         g = {k: v.detach().cpu().double().numpy() for k, v in model.state_dict().items()}
         Wz, b1 = g["z_layer.weight"], g["z_layer.bias"]
         # fold the input / output normalisation into the first and last layers
-        self._Wz = (Wz / nrm.z_std).T.astype(dtype)  # (3, w0) acts on raw z
+        Wzn = (Wz / nrm.z_std).T  # (3 | 4, w0) acts on raw [z ; depth]
+        self._Wz = Wzn[:3].astype(dtype)  # (3, w0) acts on raw z
+        self._wd = Wzn[3].astype(dtype) if self.config.depth_input else None  # on the depth
         self._b1 = (b1 - (Wz / nrm.z_std) @ nrm.z_mean).astype(dtype)
+        self._b1f = self._b1  # this frame's bias (+ the depth's part: ``prepare``)
+        self.depth = None  # the depth of the last ``prepare`` [m]
         self._A = g["handle_weight"]  # (H, 12, w0), on normalised features
         self._rel_mean, self._rel_std = nrm.rel_mean, nrm.rel_std
         self._hidden = [(g[f"hidden.{i}.weight"].T.astype(dtype), g[f"hidden.{i}.bias"].astype(dtype))
@@ -256,6 +270,26 @@ class FieldRuntime:
         """Whether ``field_rotation`` needs the object's surface (the "contact" frame)."""
         return self.frame == "contact"
 
+    @property
+    def depth_input(self) -> bool:
+        """Whether ``prepare`` needs the press depth (``field_depth``)."""
+        return bool(self.config.depth_input)
+
+    @property
+    def needs_surface(self) -> bool:
+        """Whether the field's frame or its depth input is built from x_s's surface nodes."""
+        return self.frame_from_surface or self.depth_input
+
+    def field_depth(self, R: np.ndarray, t, surface=None, collider=None) -> float | None:
+        """The press depth input (features.press_depth) of ``collider`` at (R, t) against the
+        surface nodes ``surface`` (k, 3) of x_s near it; None for a field without it. Held
+        for the substep like the frame (the field's derivatives take it as given)."""
+        if not self.depth_input:
+            return None
+        if collider is None:
+            raise ValueError("a field with the depth input needs its collider")
+        return press_depth(collider, R, t, surface)
+
     def field_rotation(self, R: np.ndarray, t=None, surface=None, collider=None) -> np.ndarray:
         """The rotation R_f of the frame this field is parameterised in, for collider pose
         (R, t): R itself ("collider", Eq. 2), the identity ("translation"), or the "contact"
@@ -271,10 +305,17 @@ class FieldRuntime:
         return surface_contact_frame(collider, R, t, surface, self.frame_up, self.frame_margin)
 
     # ---- per frame ---------------------------------------------------------------------
-    def prepare(self, F: np.ndarray, R: np.ndarray, t: np.ndarray) -> None:
-        """Per-frame handle projections P_h = A_h f_h (H, w0); f_h normalised T_c^-1 F_h."""
+    def prepare(self, F: np.ndarray, R: np.ndarray, t: np.ndarray, depth=None) -> None:
+        """Per-frame handle projections P_h = A_h f_h (H, w0); f_h normalised T_c^-1 F_h;
+        depth [m] (``field_depth``): required by a field with the depth input, folded into
+        this frame's first-layer bias."""
         R = np.asarray(R, np.float64)
         t = np.asarray(t, np.float64)
+        if self.depth_input:
+            if depth is None or not math.isfinite(float(depth)):
+                raise ValueError(f"this field takes the press depth as input; prepare got {depth!r}")
+            self.depth = float(depth)
+            self._b1f = (self._b1 + self.depth * self._wd).astype(self.dtype)
         fn = (relative_frames(F, R, t) - self._rel_mean) / self._rel_std
         P = np.einsum("hf,hfw->hw", fn, self._A)
         if not self.config.sparse:  # dense ablation: the same sum for every point
@@ -290,7 +331,7 @@ class FieldRuntime:
             raise RuntimeError("FieldRuntime.evaluate before prepare()")
         z = np.asarray(z, self.dtype)
         if self.config.sparse and isinstance(W, tuple):  # padded rows (see padded_weights)
-            a = z @ self._Wz + self._b1
+            a = z @ self._Wz + self._b1f
             _padded_matmul_add(W[0], W[1], self._Pz, a)  # sum_h w_h(X) A_h f_h
         elif self.config.sparse and isinstance(W, np.ndarray) and W.dtype == self.dtype:
             # dense weight rows: z Wz + W P + b1 as one GEMM, [z | W | 1] [Wz; P; b1] (a K = 3
@@ -301,12 +342,12 @@ class FieldRuntime:
             X[:, -1] = 1.0
             a = X @ self._stacked()
         elif self.config.sparse:
-            a = z @ self._Wz + self._b1
+            a = z @ self._Wz + self._b1f
             if W.dtype != self.dtype:  # pass W in the runtime's dtype to skip this cast
                 W = W.astype(self.dtype)
             a += W @ self._P  # sum_h w_h(X) A_h f_h: nnz(w(X)) x width per point
         else:
-            a = z @ self._Wz + self._b1 + self._P
+            a = z @ self._Wz + self._b1f + self._P
         h = np.tanh(a, out=a)
         hs = [h]
         for Wl, bl in self._hidden:
@@ -330,7 +371,7 @@ class FieldRuntime:
         """(3 + H + 1, w0) [Wz; P; b1] for this frame's P (built once per ``prepare``)."""
         st = self._stack
         if st is None or st[0] is not self._P:
-            st = self._stack = (self._P, np.vstack([self._Wz, self._P, self._b1[None]]))
+            st = self._stack = (self._P, np.vstack([self._Wz, self._P, self._b1f[None]]))
         return st[1]
 
     def drdz_at(self, rows: np.ndarray) -> np.ndarray:
@@ -413,7 +454,8 @@ class FieldRuntime:
                      t: np.ndarray, surface=None, collider=None) -> np.ndarray:
         """(k,3) world displacement u = R_f r(R_f^T (x_s - t)) for world points x_s (k,3)
         (R_f: the field's frame, ``field_rotation(R, t, surface, collider)``)."""
+        depth = self.field_depth(R, t, surface, collider)
         R = self.field_rotation(R, t, surface, collider)
-        self.prepare(F, R, t)
+        self.prepare(F, R, t, depth)
         r, _ = self.evaluate((x_s - t) @ R, W)
         return r @ np.asarray(R).T

@@ -135,6 +135,27 @@ class FieldData:
     sample_weight: np.ndarray | None = None  # (S,) loss weight per sample, mean 1
     frame_meta: dict = field(default_factory=dict)  # frame, frame_up, frame_margin: checkpoint meta
     frames: np.ndarray | None = None  # (S, 3, 3) each sample's field-frame rotation (r = d R)
+    depth: np.ndarray | None = None  # (S,) press depth (features.press_depth; nan: no collider)
+
+
+def with_depth_input(data: FieldData) -> FieldData:
+    """``data`` with each point's z extended by its sample's press depth, [z ; depth] (P, 4):
+    the input of a field with FieldConfig.depth_input."""
+    if data.depth is None or not np.isfinite(data.depth).all():
+        raise DataError("the depth input needs the collider (build_data collider=)")
+    for p in (data.nodes, data.edges_a, data.edges_b):
+        if p.z.shape[1] == 3:
+            p.z = np.hstack([p.z, data.depth[p.sid][:, None]])
+    return data
+
+
+def fit_normalisation(data: FieldData, mask_s: np.ndarray, kinds=None) -> Normalisation:
+    """Normalisation.fit on the samples ``mask_s`` (S,) bool; with the depth's statistics
+    appended where the points carry it (``with_depth_input``)."""
+    m = mask_s[data.nodes.sid]
+    z = data.nodes.z[m]
+    norm = Normalisation.fit(z[:, :3], data.rel[mask_s], data.nodes.r[m], kinds)
+    return norm.with_depth(z[:, 3]) if z.shape[1] == 4 else norm
 
 
 def energy_radius(dist: np.ndarray, energy: np.ndarray, share: float) -> float:
@@ -164,7 +185,7 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
     rng = np.random.default_rng(cfg.seed)
     edges = surface_edges(mesh.faces)
     n = mesh.n_nodes
-    rels, groups, cfgs, locs, rots = [], [], [], [], []
+    rels, groups, cfgs, locs, rots, depths = [], [], [], [], [], []
     nd, ea, eb = [], [], []
     reach_z, rmax, msq = [], 0.0, []
     for s, smp in enumerate(samples):
@@ -173,9 +194,13 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
             raise DataError(f"sample {int(smp.get('index', s))}: r is {r.shape}, mesh has {n} nodes")
         q, R, t = smp["q"], np.asarray(smp["R"], np.float64), np.asarray(smp["t"], np.float64)
         xs = subspace.deform(q)
+        phi_s = None
+        if collider is not None:  # the collider's SDF at x_s's surface nodes
+            phi_s = collider.sdf_world(Pose(R, t), xs[sn])[0]
+        depths.append(-float(phi_s.min()) if phi_s is not None else np.nan)  # press_depth
         if frame == "contact":  # from x_s's surface nodes, as the run time builds it
             surf = xs[sn]
-            e3 = contact_direction(surf, collider.sdf_world(Pose(R, t), surf)[0], t)
+            e3 = contact_direction(surf, phi_s, t)
             if e3 is None:
                 raise DataError(f"sample {int(smp.get('index', s))}: no surface node within "
                                 f"{CONTACT_CUTOFF * CONTACT_MARGIN * 1e3:.0f} mm of the "
@@ -226,7 +251,7 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
                      float(max(reach_z) if reach_z else 0.0), rmax, len(rels), sw / sw.mean(),
                      frame_meta={"frame": frame} if frame != "contact" else
                      {"frame": frame, "frame_up": list(UP), "frame_margin": CONTACT_MARGIN},
-                     frames=np.stack(rots))
+                     frames=np.stack(rots), depth=np.asarray(depths))
 
 
 def split_groups(groups: np.ndarray, fraction: float, seed: int) -> np.ndarray:
@@ -317,7 +342,7 @@ def prediction_reach(model: ContactField, T: _Tensors, energy_reach: float, floo
     dev = T.nodes[0].device
     S = len(T.sw)
     sid, _, zn, rn = T.nodes
-    z = zn * model.z_std + model.z_mean  # collider frame [m]
+    z = (zn * model.z_std + model.z_mean)[:, :3]  # collider frame [m] (not the depth)
     dist = torch.linalg.norm(z, dim=1)
     e_in = torch.empty(len(sid), device=dev, dtype=torch.float64)
     for a in range(0, len(sid), chunk):
@@ -396,11 +421,11 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
     if field_config.n_handles != subspace.n_handles:
         field_config = dataclasses.replace(field_config, n_handles=subspace.n_handles)
     data = build_data(samples, mesh, subspace, cfg, frame, collider)
+    if field_config.depth_input:
+        with_depth_input(data)
     val_s = split_groups(data.groups, cfg.val_fraction, cfg.seed)
     tr_s = ~val_s
-    trn = data.nodes.sid
-    norm = Normalisation.fit(data.nodes.z[tr_s[trn]], data.rel[tr_s], data.nodes.r[tr_s[trn]],
-                             subspace.kinds if cfg.shared_handles else None)
+    norm = fit_normalisation(data, tr_s, subspace.kinds if cfg.shared_handles else None)
     model = ContactField(field_config, norm).to(dev)
     if cfg.shared_handles:
         model.add_shared_block()
@@ -502,10 +527,10 @@ class _Projected:
         S = data.n_samples
         if len(sid) != S * n or not (node.reshape(S, n) == np.arange(n)).all():
             raise DataError("loss 'projected' needs every node of every sample (far_fraction 1)")
-        z, r = z.reshape(S, n, 3), r.reshape(S, n, 3)
+        z, r = z.reshape(S, n, -1), r.reshape(S, n, 3)  # z: [z ; depth] with the depth input
         d = np.einsum("snj,sij->sni", r, data.frames)  # world: d = r R_f^T
         self.d = torch.as_tensor(d, dtype=torch.float32, device=dev)
-        self.live = [np.flatnonzero(np.einsum("ij,ij->i", z[k], z[k]) <= reach * reach)
+        self.live = [np.flatnonzero(np.einsum("ij,ij->i", z[k, :, :3], z[k, :, :3]) <= reach * reach)
                      for k in range(S)]
         f32 = dict(dtype=torch.float32, device=dev)
         self.zn = [torch.as_tensor((z[k, lv] - norm.z_mean) / norm.z_std, **f32)
@@ -561,13 +586,13 @@ def train_projected(samples, mesh, subspace, field_config: FieldConfig, cfg: Tra
         field_config = dataclasses.replace(field_config, n_handles=subspace.n_handles)
     data = build_data(samples, mesh, subspace, dataclasses.replace(cfg, far_fraction=1.0),
                       frame, collider)
+    if field_config.depth_input:
+        with_depth_input(data)
     reach = data.reach if cfg.reach_max is None else min(data.reach, float(cfg.reach_max))
     reach = max(reach, floor)
     val_s = split_groups(data.groups, cfg.val_fraction, cfg.seed)
-    trn = data.nodes.sid
     tr_mask = ~val_s
-    norm = Normalisation.fit(data.nodes.z[tr_mask[trn]], data.rel[tr_mask], data.nodes.r[tr_mask[trn]],
-                             subspace.kinds if cfg.shared_handles else None)
+    norm = fit_normalisation(data, tr_mask, subspace.kinds if cfg.shared_handles else None)
     model = ContactField(field_config, norm).to(dev)
     if cfg.shared_handles:
         model.add_shared_block()
