@@ -237,7 +237,7 @@ def reach_ceiling(samples: list[dict], scene, reach: float) -> dict:
 # the training choices of the evaluated checkpoint that the fields trained here copy
 # (the dense ablation, the network sizes, the configuration sweep): same recipe, quick length
 RECIPE_KEYS = ("shared_handles", "specific_decay", "val_by", "outlier_ratio", "reach_from",
-               "reach_tolerance", "reach_floor_margin", "loss", "reach_max")
+               "reach_tolerance", "reach_floor_margin", "loss", "reach_max", "lr")
 
 
 def model_recipe(meta: dict | None) -> dict:

@@ -209,14 +209,18 @@ def test_score_leaves_samples_without_contact_out_of_the_relative_error():
 
 def test_fields_trained_for_the_report_follow_the_models_recipe():
     """The dense ablation, the network sizes and the configuration sweep are trained with
-    the evaluated checkpoint's own choices (shared block, validation groups, outliers)."""
+    the evaluated checkpoint's own choices (shared block, validation groups, outliers, loss,
+    learning rate, reach cap)."""
     meta = {"train_config": {"shared_handles": True, "val_by": "location", "lr": 5.0,
-                             "outlier_ratio": 3.0}}
+                             "outlier_ratio": 3.0, "loss": "projected", "reach_max": 0.07,
+                             "epochs": 400, "patience": 99}}
     recipe = ev.model_recipe(meta)
-    assert recipe == {"shared_handles": True, "val_by": "location", "outlier_ratio": 3.0}
+    assert recipe == {"shared_handles": True, "val_by": "location", "outlier_ratio": 3.0,
+                      "loss": "projected", "reach_max": 0.07, "lr": 5.0}
     tc, _ = ev._train_cfg(ev.EvalSettings(epochs=3, patience=2), recipe)
     assert tc.shared_handles and tc.val_by == "location" and tc.outlier_ratio == 3.0
-    assert tc.epochs == 3 and tc.patience == 2 and tc.lr != 5.0  # the length stays quick
+    assert tc.loss == "projected" and tc.reach_max == 0.07 and tc.lr == 5.0
+    assert tc.epochs == 3 and tc.patience == 2  # the length stays quick
     assert ev.model_recipe({}) == {} and ev.model_recipe(None) == {}
     # the frame travels with the recipe, not into TrainConfig
     assert ev.model_recipe({**meta, "frame": "translation"})["frame"] == "translation"
