@@ -593,16 +593,19 @@ def report_markdown(rep: dict) -> str:
 def _ceiling_markdown(c: dict | None) -> list[str]:
     if not c:
         return []
-    where = (f"within {c['reach_m'] * 1e3:.1f} mm of the collider origin (u = 0 beyond)"
+    where = (f"within {c['reach_m'] * 1e3:.1f} mm of the collider origin (its output is 0 "
+             "beyond, before any projection)"
              if c["reach_m"] is not None else "at every node (no reach)")
     return ["## What the field's reach allows (from the ground truth)", "",
             f"The contact-centric field runs {where}. Even a field exact inside that reach "
             "leaves:", "",
             "| | rel. error mean | rel. error p95 |", "|---|---|---|",
-            f"| cut: u = u_gt inside the reach, 0 beyond (the run time's rule) | "
+            f"| cut: u = u_gt inside the reach, 0 beyond (a field trained with the default "
+            f"loss) | "
             f"{c['cut']['relative_error_mean']:.3f} | {c['cut']['relative_error_p95']:.3f} |",
             f"| projected: the best field of this reach with its output taken into the null "
-            f"space of U, as the ground truth is | {c['projected']['relative_error_mean']:.3f} "
+            f"space of U, as the ground truth is (`--loss projected`) | "
+            f"{c['projected']['relative_error_mean']:.3f} "
             f"| {c['projected']['relative_error_p95']:.3f} |", ""]
 
 
