@@ -387,6 +387,49 @@ def drop_outliers(samples, ratio: float, log=None):
     return kept
 
 
+class _Epochs:
+    """The epoch loop's bookkeeping shared by both losses: the cosine learning rate, the
+    history, the best state (early stopping on each epoch's score), the progress bar, the log."""
+
+    def __init__(self, cfg: TrainConfig, log, desc: str):
+        self.cfg, self.log = cfg, log
+        self.best, self.best_state, self.best_epoch, self.history = math.inf, None, -1, []
+        self.bar = range(cfg.epochs)
+        if cfg.progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(self.bar, desc=desc, unit="epoch")
+
+    def __iter__(self):
+        return iter(self.bar)
+
+    def set_lr(self, opt, epoch: int) -> float:
+        cfg = self.cfg
+        lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * epoch / max(cfg.epochs, 1)))
+        for g in opt.param_groups:
+            g["lr"] = lr
+        return lr
+
+    def end(self, model, epoch: int, rec: dict, score: float, sums: dict, val_key: str) -> bool:
+        """Record the epoch; True when early stopping ends the loop."""
+        self.history.append(rec)
+        if score < self.best:
+            self.best, self.best_epoch = score, epoch
+            self.best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        if self.cfg.progress:
+            self.bar.set_postfix(node=f"{sums['node_l2']:.3g}", edge=f"{sums['edge_l2']:.3g}",
+                                 val=f"{rec.get(val_key, float('nan')):.3g}")
+        if self.log is not None:
+            self.log(rec)
+        return epoch - self.best_epoch >= self.cfg.patience
+
+    def restore(self, model) -> None:
+        """The best state, the shared block folded (the saved field is the plain Eq. 4 one)."""
+        model.load_state_dict(self.best_state)
+        model.fold_shared_block()
+        model.eval()
+
+
 REACH_FROM = ("energy", "validation")  # TrainConfig.reach_from
 
 
@@ -438,16 +481,9 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
     steps = max(1, math.ceil(passes * Ttr.n_nodes / bn))
     if cfg.max_steps_per_epoch:
         steps = min(steps, cfg.max_steps_per_epoch)
-    best, best_state, best_epoch, history = math.inf, None, -1, []
-    bar = range(cfg.epochs)
-    if cfg.progress:
-        from tqdm import tqdm
-
-        bar = tqdm(bar, desc="train", unit="epoch")
-    for epoch in bar:
-        lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * epoch / max(cfg.epochs, 1)))
-        for g in opt.param_groups:
-            g["lr"] = lr
+    ep = _Epochs(cfg, log, "train")
+    for epoch in ep:
+        lr = ep.set_lr(opt, epoch)
         model.train()
         perm_n = torch.as_tensor(np.concatenate([rng.permutation(Ttr.n_nodes) for _ in range(passes)]),
                                  device=dev)
@@ -469,21 +505,9 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
         rec = {"epoch": epoch, "lr": lr, **{f"train_{k}": v for k, v in sums.items()}}
         if Tva is not None:
             rec.update({f"val_{k}": v for k, v in evaluate_split(model, Tva, cfg.edge_weight).items()})
-        score = rec.get("val_total", rec["train_total"])
-        history.append(rec)
-        if score < best:
-            best, best_epoch = score, epoch
-            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-        if cfg.progress:
-            bar.set_postfix(node=f"{sums['node_l2']:.3g}", edge=f"{sums['edge_l2']:.3g}",
-                            val=f"{rec.get('val_total', float('nan')):.3g}")
-        if log is not None:
-            log(rec)
-        if epoch - best_epoch >= cfg.patience:
+        if ep.end(model, epoch, rec, rec.get("val_total", rec["train_total"]), sums, "val_total"):
             break
-    model.load_state_dict(best_state)
-    model.fold_shared_block()
-    model.eval()
+    ep.restore(model)
     reach = data.reach
     curve = prediction_reach(model, Tva if Tva is not None else Ttr, data.reach, floor,
                              cfg.reach_tolerance)
@@ -491,7 +515,7 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
         reach = curve["radius"]
     if cfg.reach_max is not None:
         reach = min(reach, float(cfg.reach_max))
-    metrics = {"best_epoch": best_epoch, "epochs_run": len(history),
+    metrics = {"best_epoch": ep.best_epoch, "epochs_run": len(ep.history),
                "train": evaluate_split(model, Ttr, cfg.edge_weight),
                "val": evaluate_split(model, Tva, cfg.edge_weight) if Tva is not None else None,
                "n_samples": data.n_samples, "n_train_samples": int(tr_s.sum()),
@@ -501,7 +525,7 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
                "max_displacement": data.max_displacement, "device": str(dev), "frame": frame,
                "frame_meta": data.frame_meta,
                "seconds": time.perf_counter() - t0}
-    return TrainResult(model.cpu(), norm, history, metrics)
+    return TrainResult(model.cpu(), norm, ep.history, metrics)
 
 
 class _Projected:
@@ -624,16 +648,9 @@ def train_projected(samples, mesh, subspace, field_config: FieldConfig, cfg: Tra
                 "rel_mean": float(torch.sqrt(nt).mean()),
                 "rel_l2": float(torch.sqrt((nt * T.dn2[ids]).sum() / T.dn2[ids].sum()))}
 
-    best, best_state, best_epoch, history = math.inf, None, -1, []
-    bar = range(cfg.epochs)
-    if cfg.progress:
-        from tqdm import tqdm
-
-        bar = tqdm(bar, desc="train (projected)", unit="epoch")
-    for epoch in bar:
-        lr = cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1 + math.cos(math.pi * epoch / max(cfg.epochs, 1)))
-        for g in opt.param_groups:
-            g["lr"] = lr
+    ep = _Epochs(cfg, log, "train (projected)")
+    for epoch in ep:
+        lr = ep.set_lr(opt, epoch)
         model.train()
         perm = rng.permutation(tr_ids)
         sums = {"node_l2": 0.0, "edge_l2": 0.0, "total": 0.0}
@@ -656,22 +673,11 @@ def train_projected(samples, mesh, subspace, field_config: FieldConfig, cfg: Tra
         if ve is not None:
             rec.update({f"val_{k}": v for k, v in ve.items()})
         score = rec["val_rel_mean"] if ve is not None else rec["train_total"]
-        history.append(rec)
-        if score < best:
-            best, best_epoch = score, epoch
-            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
-        if cfg.progress:
-            bar.set_postfix(node=f"{sums['node_l2']:.3g}", edge=f"{sums['edge_l2']:.3g}",
-                            val=f"{rec.get('val_rel_mean', float('nan')):.3g}")
-        if log is not None:
-            log(rec)
-        if epoch - best_epoch >= cfg.patience:
+        if ep.end(model, epoch, rec, score, sums, "val_rel_mean"):
             break
-    model.load_state_dict(best_state)
-    model.fold_shared_block()
-    model.eval()
+    ep.restore(model)
     meta = {**data.frame_meta, "projection": "nullspace"}
-    metrics = {"best_epoch": best_epoch, "epochs_run": len(history), "loss": "projected",
+    metrics = {"best_epoch": ep.best_epoch, "epochs_run": len(ep.history), "loss": "projected",
                "train": split_error(tr_ids), "val": split_error(va_ids),
                "n_samples": data.n_samples, "n_train_samples": int(tr_mask.sum()),
                "n_val_samples": int(val_s.sum()), "samples_per_step": per_step,
@@ -680,4 +686,4 @@ def train_projected(samples, mesh, subspace, field_config: FieldConfig, cfg: Tra
                "reach_max": cfg.reach_max, "max_displacement": data.max_displacement,
                "device": str(dev), "frame": frame, "frame_meta": meta,
                "seconds": time.perf_counter() - t0}
-    return TrainResult(model.cpu(), norm, history, metrics)
+    return TrainResult(model.cpu(), norm, ep.history, metrics)
