@@ -453,9 +453,6 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
         raise DataError(f"TrainConfig.reach_from must be one of {REACH_FROM}, found {cfg.reach_from!r}")
     if cfg.loss not in LOSSES:
         raise DataError(f"TrainConfig.loss must be one of {LOSSES}, found {cfg.loss!r}")
-    if cfg.loss == "projected":
-        return train_projected(samples, mesh, subspace, field_config, cfg, log, frame, floor,
-                               collider, fixed_nodes)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     t0 = time.perf_counter()
@@ -463,7 +460,10 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
     samples = drop_outliers(samples, cfg.outlier_ratio, log)
     if field_config.n_handles != subspace.n_handles:
         field_config = dataclasses.replace(field_config, n_handles=subspace.n_handles)
-    data = build_data(samples, mesh, subspace, cfg, frame, collider)
+    projected = cfg.loss == "projected"  # whole samples: every node of every sample
+    data = build_data(samples, mesh, subspace,
+                      dataclasses.replace(cfg, far_fraction=1.0) if projected else cfg,
+                      frame, collider)
     if field_config.depth_input:
         with_depth_input(data)
     val_s = split_groups(data.groups, cfg.val_fraction, cfg.seed)
@@ -472,6 +472,9 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
     model = ContactField(field_config, norm).to(dev)
     if cfg.shared_handles:
         model.add_shared_block()
+    if projected:
+        return train_projected(data, mesh, subspace, model, norm, val_s, cfg, log, frame, floor,
+                               fixed_nodes, rng, t0, dev)
     Ttr = _Tensors(data, tr_s, norm, dev)
     Tva = _Tensors(data, val_s, norm, dev) if val_s.any() else None
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -593,33 +596,20 @@ class _Projected:
         return node_t, edge_t
 
 
-def train_projected(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainConfig,
-                    log, frame: str, floor: float, collider, fixed_nodes) -> TrainResult:
+def train_projected(data: FieldData, mesh, subspace, model: ContactField, norm: Normalisation,
+                    val_s: np.ndarray, cfg: TrainConfig, log, frame: str, floor: float,
+                    fixed_nodes, rng, t0: float, dev) -> TrainResult:
     """``loss: projected`` (TrainConfig.loss): whole samples, the field's output taken into
     the null space of U (nullspace.py, Sec. 4.3), each sample's node and surface-edge terms
     relative to its own size (node: ||P u - d||^2 / ||d||^2, the report's error squared; edge:
     the same over the surface edges' differences, Sec. 4.1), both logged. The reach is fixed
     before training (the energy radius, capped by reach_max); validation and early stopping
-    on the validation samples' mean relative error, as the report measures it."""
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    t0 = time.perf_counter()
-    dev = resolve_device(cfg.device)
-    samples = drop_outliers(samples, cfg.outlier_ratio, log)
-    if field_config.n_handles != subspace.n_handles:
-        field_config = dataclasses.replace(field_config, n_handles=subspace.n_handles)
-    data = build_data(samples, mesh, subspace, dataclasses.replace(cfg, far_fraction=1.0),
-                      frame, collider)
-    if field_config.depth_input:
-        with_depth_input(data)
+    on the validation samples' mean relative error, as the report measures it. Called by
+    ``train_field`` with its data (every node kept), new model, its normalisation, the
+    validation mask, the seeded generator, the start time and the device."""
     reach = data.reach if cfg.reach_max is None else min(data.reach, float(cfg.reach_max))
     reach = max(reach, floor)
-    val_s = split_groups(data.groups, cfg.val_fraction, cfg.seed)
     tr_mask = ~val_s
-    norm = fit_normalisation(data, tr_mask, subspace.kinds if cfg.shared_handles else None)
-    model = ContactField(field_config, norm).to(dev)
-    if cfg.shared_handles:
-        model.add_shared_block()
     T = _Projected(data, mesh, subspace, reach, fixed_nodes, norm, dev)
     r_std = torch.as_tensor(norm.r_std, dtype=torch.float32, device=dev)
     tr_ids = np.flatnonzero(tr_mask & T.has)
