@@ -28,6 +28,7 @@ import scipy.sparse as sp
 from . import render
 from .config import from_dict, read_yaml
 from .errors import DataError
+from .field.data import NO_CONTACT
 from .field.nullspace import NullSpaceOutput
 from .geometry import Pose
 from .paths import shown
@@ -36,8 +37,6 @@ from .heldout import (HELDOUT_MODES, HELDOUT_TEXT, heldout_gaps, heldout_plan,  
 
 METHODS = ("contact_centric", "object_space", "dense", "subspace_only", "sdf_projection",
            "full_fem")
-# a held-out sample whose FEM displacement stays below this everywhere had no contact [m]
-NO_CONTACT = 1e-6
 REQUIRED = ("relative_error_mean", "relative_error_p95", "max_error_mm", "ms_per_eval")
 
 
@@ -93,8 +92,7 @@ class _Field:
         xs = self.sub.deform(q)
         surf = xs[self.surface_nodes] if self.rt.needs_surface else None
         # the field's frame and depth input (features.py)
-        R = self.rt.field_rotation(np.asarray(s["R"]), t, surf, self.collider)
-        depth = self.rt.field_depth(np.asarray(s["R"]), t, surf, self.collider)
+        R, depth = self.rt.surface_inputs(np.asarray(s["R"]), t, surf, self.collider)
         z = (xs - t) @ R  # collider frame (Eq. 2)
         live = np.flatnonzero(np.einsum("ij,ij->i", z, z) <= self.reach ** 2)
         u = np.zeros_like(xs)
@@ -201,11 +199,9 @@ def reach_ceiling(samples: list[dict], scene, reach: float) -> dict:
       least-squares fit on F's free dofs), the error the far-field counter-displacement
       leaves when the subspace absorbs what it can.
     """
-    from .fem.solver import free_dof_mask
-
     sub = scene.subspace
-    free = free_dof_mask(scene.mesh.n_nodes, scene.fixed_nodes)
-    U = sp.csr_matrix(sub.basis)
+    ns = NullSpaceOutput.for_scene(scene)  # its C: U with the Dirichlet dofs' rows zeroed
+    free = ns.fixed.reshape(-1) == 0.0
     cut, proj = [], []
     for s in samples:
         d = np.asarray(s["r"], np.float64) @ np.asarray(s["R"]).T  # world (n, 3)
@@ -220,7 +216,7 @@ def reach_ceiling(samples: list[dict], scene, reach: float) -> dict:
         if len(rows) == 0:
             proj.append(0.0)
             continue
-        A, b = U[rows].toarray(), d.ravel()[rows]
+        A, b = ns.C[rows].toarray(), d.ravel()[rows]
         a = np.linalg.lstsq(A, b, rcond=None)[0]
         proj.append(math.sqrt(float(((b - A @ a) ** 2).sum()) / nd2))
 

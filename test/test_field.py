@@ -612,6 +612,13 @@ def test_press_depth_is_minus_the_least_sdf_of_the_surface_nodes():
     R = axis_angle_to_matrix([0.3, -0.2, 0.5])  # a sphere's rotation changes nothing
     assert press_depth(ball, R, np.array([0.0, 0.0, 0.015]), plane) == pytest.approx(0.005, abs=1e-12)
     assert press_depth(ball, np.eye(3), np.zeros(3), np.zeros((0, 3))) == 0.0
+    # surface_inputs: the contact frame and the depth from one SDF evaluation, as the two apart
+    from contact_deform.field.features import surface_contact_frame, surface_inputs
+
+    for t in ([0.004, -0.003, 0.015], [0.0, 0.0, 0.026], [0.02, 0.01, 0.012]):
+        Rf, depth = surface_inputs(ball, R, np.array(t), plane)
+        np.testing.assert_allclose(Rf, surface_contact_frame(ball, R, np.array(t), plane), atol=1e-12)
+        assert depth == pytest.approx(press_depth(ball, R, np.array(t), plane), abs=1e-15)
 
 
 def test_training_points_carry_their_samples_depth():

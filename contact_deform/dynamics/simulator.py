@@ -404,7 +404,7 @@ class Simulator:
     def _contact_stage(self, q_pred: np.ndarray, poses: dict, use_fields: bool):
         """SurfaceContact over the points a collider can reach this substep, or None."""
         cfg = self.config
-        if use_fields:  # the config may have been replaced since __init__
+        if use_fields:  # the config may have been replaced (or changed) since __init__
             self._check_projected(cfg)
         if cfg.culling:  # a cheap first test on last frame's box, grown by this step's motion
             grow = cfg.reach_margin + float(np.abs(self.point_basis_motion(q_pred)))
@@ -497,8 +497,7 @@ class Simulator:
             # the field's frame: the collider's (Eq. 2), the world axes ("translation"), or
             # the "contact" frame from x_s's surface nodes near the collider at the predicted
             # state, held for the substep (features.contact_frame)
-            fr = getattr(fld, "field_rotation", None)
-            surf = None
+            depth = None
             if getattr(fld, "needs_surface", False):
                 # only surface nodes within radius + the weights' cutoff carry weight
                 # (features.surface_contact_frame), and the depth's minimum of phi is near
@@ -507,14 +506,15 @@ class Simulator:
                 margin = getattr(fld, "frame_margin", 0.0)
                 if in_reach is not None and reach >= col.radius + CONTACT_CUTOFF * margin:
                     sn = np.flatnonzero(in_reach & self._surf_mask)
-                surf = nodes[sn]
-            if getattr(fld, "frame_from_surface", False):
-                st.Rf = np.asarray(fr(pose.R, pose.t, surf, col))
+                # the frame and the press depth into x_s at the predicted state, held for
+                # the substep (one SDF evaluation for both: FieldRuntime.surface_inputs)
+                Rf, depth = fld.surface_inputs(pose.R, pose.t, nodes[sn], col)
+                st.Rf = np.asarray(Rf, float)
             else:
+                fr = getattr(fld, "field_rotation", None)
                 st.Rf = np.asarray(fr(pose.R), float) if callable(fr) else pose.R
-            if getattr(fld, "depth_input", False):
-                # the press depth into x_s at the predicted state, held for the substep
-                fld.prepare(frames, st.Rf, pose.t, fld.field_depth(pose.R, pose.t, surf, col))
+            if depth is not None:
+                fld.prepare(frames, st.Rf, pose.t, depth)
             else:
                 fld.prepare(frames, st.Rf, pose.t)
         return st

@@ -35,6 +35,9 @@ import numpy as np
 from ..errors import DataError
 
 FORMAT = 1
+# [m] a sample whose target displacement stays below this everywhere had no contact (a
+# star's notch over the contact node): the report and the projected loss leave it out
+NO_CONTACT = 1e-6
 SAMPLE_KEYS = ("q", "R", "t", "depth", "contact_node", "config_index", "rotation_index",
                "r", "converged", "iterations", "residual", "seconds")
 META_KEYS = ("format", "scene", "variant", "scene_digest", "collider", "subspace")

@@ -156,6 +156,20 @@ def surface_contact_frame(collider, R: np.ndarray, t: np.ndarray, points: np.nda
     return contact_frame(surface_contact_direction(collider, R, t, points, margin), up)
 
 
+def surface_inputs(collider, R: np.ndarray, t: np.ndarray, points: np.ndarray, up=UP,
+                   margin: float = CONTACT_MARGIN) -> tuple[np.ndarray, float]:
+    """(the "contact" frame R_f, the press depth) of ``collider`` at pose (R, t) against the
+    object's surface nodes ``points`` (k, 3), from one SDF evaluation for both. The frame's
+    weights are exactly zero beyond the cutoff, so the unfiltered points give the frame of
+    ``surface_contact_frame`` (and of the trainer's ``build_data``, which weighs them all)."""
+    pts = np.asarray(points, np.float64)
+    if not len(pts):
+        return contact_frame(None, up), 0.0
+    t = np.asarray(t, np.float64)
+    phi = collider.sdf_world(Pose(np.asarray(R, np.float64), t), pts)[0]
+    return contact_frame(contact_direction(pts, phi, t, margin), up), -float(phi.min())
+
+
 def press_depth(collider, R: np.ndarray, t: np.ndarray, points) -> float:
     """The press depth [m]: -min phi of ``collider`` at pose (R, t) over the object's surface
     nodes ``points`` (k, 3) world (of x_s, the subspace state, as every other input of the

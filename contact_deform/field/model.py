@@ -26,7 +26,8 @@ from torch import nn
 
 from ..errors import ConfigError
 from .features import (CONTACT_MARGIN, FRAMES, UP, Normalisation, contact_frame, frame_rotation,
-                       press_depth, relative_frames, relative_frames_grad, surface_contact_frame)
+                       press_depth, relative_frames, relative_frames_grad, surface_contact_frame,
+                       surface_inputs)
 from .nullspace import PROJECTIONS
 
 FRAME = 1  # subspace handle kind with 12 dofs (point handles: 3); see subspace/base.py
@@ -304,6 +305,16 @@ class FieldRuntime:
             return contact_frame(None, self.frame_up)
         return surface_contact_frame(collider, R, t, surface, self.frame_up, self.frame_margin)
 
+    def surface_inputs(self, R: np.ndarray, t, surface=None, collider=None):
+        """(R_f, depth): ``field_rotation`` and ``field_depth`` together; a "contact" frame
+        field with the depth input gets both from one SDF evaluation of ``surface``
+        (features.surface_inputs)."""
+        if (self.frame == "contact" and self.depth_input and surface is not None
+                and collider is not None):
+            return surface_inputs(collider, R, t, surface, self.frame_up, self.frame_margin)
+        return (self.field_rotation(R, t, surface, collider),
+                self.field_depth(R, t, surface, collider))
+
     # ---- per frame ---------------------------------------------------------------------
     def prepare(self, F: np.ndarray, R: np.ndarray, t: np.ndarray, depth=None) -> None:
         """Per-frame handle projections P_h = A_h f_h (H, w0); f_h normalised T_c^-1 F_h;
@@ -454,8 +465,7 @@ class FieldRuntime:
                      t: np.ndarray, surface=None, collider=None) -> np.ndarray:
         """(k,3) world displacement u = R_f r(R_f^T (x_s - t)) for world points x_s (k,3)
         (R_f: the field's frame, ``field_rotation(R, t, surface, collider)``)."""
-        depth = self.field_depth(R, t, surface, collider)
-        R = self.field_rotation(R, t, surface, collider)
+        R, depth = self.surface_inputs(R, t, surface, collider)
         self.prepare(F, R, t, depth)
         r, _ = self.evaluate((x_s - t) @ R, W)
         return r @ np.asarray(R).T

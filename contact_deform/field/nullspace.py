@@ -5,7 +5,7 @@ sample lies in the null space of the subspace basis U, U^T d = 0 on the free dof
 the Dirichlet ones), so that the subspace state q alone carries what the subspace can
 represent. A field that is zero beyond its reach cannot produce the far part of d (the
 counter-displacement the constraint spreads over the object: 17% of |d|^2 on the jelly's
-held-out samples lies beyond the shipped field's 68.6-mm reach). Taking the field's output
+held-out samples lies beyond 68.6 mm of the collider). Taking the field's output
 into the same null space,
 
     P u = u - U (U^T U)^+ U^T u   (on the free dofs; 0 on the Dirichlet dofs),

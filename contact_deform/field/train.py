@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from ..errors import DataError
+from .data import NO_CONTACT
 from ..geometry import Pose
 from .features import (CONTACT_CUTOFF, CONTACT_MARGIN, FRAMES, UP, Normalisation,
                        contact_direction, contact_frame, frame_rotation, relative_frames)
@@ -26,7 +27,6 @@ from .model import ContactField, FieldConfig
 
 VAL_BY = ("auto", "configuration", "location")  # TrainConfig.val_by
 LOSSES = ("points", "projected")  # TrainConfig.loss
-NO_CONTACT = 1e-6  # [m] a sample whose target stays below this had no contact (as the report's)
 
 
 @dataclass
@@ -570,7 +570,7 @@ class _Projected:
         ea, eb = self.edges[:, 0], self.edges[:, 1]
         self.dn2 = (dd ** 2).sum(dim=(1, 2))  # (S,) ||d||^2
         self.de2 = ((dd[:, ea] - dd[:, eb]) ** 2).sum(dim=(1, 2))  # over the surface edges
-        # the samples the collider touched (as the report counts them: evaluate.NO_CONTACT)
+        # the samples the collider touched (as the report counts them: data.NO_CONTACT)
         self.has = (self.d.abs().amax(dim=(1, 2)) > NO_CONTACT).cpu().numpy()
 
     def terms(self, model: ContactField, ids, r_std) -> tuple[torch.Tensor, torch.Tensor]:
