@@ -32,7 +32,7 @@ demo: $(STAMP)
 # into data/full/ (resumable), then training. About 3 h on one core (measured, shared machine). Each .pt has its
 # commands beside it (.cmd.txt). GEN_<name> are the generator flags each model was made with.
 TRAIN_jelly_sphere := --shared-handles --val-by location --loss projected --depth-input --lr 0.003 --reach-max 0.07
-GEN_jelly_sphere := --scene jelly --collider sphere --configurations 5 --locations 48 --rotations 2 --depths 3 --jobs 2
+GEN_jelly_sphere := --scene jelly --collider sphere --configurations 5 --locations 192 --rotations 1 --depths 3 --jobs 2
 GEN_jelly_star := --scene jelly --collider star --configurations 5 --locations 16 --rotations 2 --depths 3
 # duck + sphere: 120 contact locations on one configuration (a location whose handles saw no
 # training contact is what the held-out samples test; at the same FEM budget, 3 x 40 gave

@@ -267,6 +267,10 @@ def test_cli_trains_from_a_sample_directory_and_records_the_command(tmp_path, mo
     with pytest.raises(SystemExit):
         main(["--data", str(data), "--out", str(tmp_path / "b.pt"), "--loss", "whole"])
     assert not (tmp_path / "b.pt").exists()
+    # --reach-from would be ignored by the projected loss (its reach is fixed): refused
+    assert main(["--data", str(data), "--out", str(tmp_path / "f.pt"), "--loss", "projected",
+                 "--reach-from", "energy", "--no-progress"]) == 2
+    assert not (tmp_path / "f.pt").exists()
     scene.digest = lambda: "beef"  # the scene changed since the samples were made
     assert main(["--data", str(data), "--out", str(tmp_path / "x.pt"), "--no-progress"]) == 2
     assert not (tmp_path / "x.pt").exists()

@@ -116,6 +116,10 @@ def main(argv=None) -> int:
         if args.no_progress:
             over["progress"] = False
         tcfg = dataclasses.replace(tcfg, **over)
+        if args.reach_from is not None and tcfg.loss == "projected":
+            raise ConfigError("--reach-from has no effect with the projected loss: its reach is "
+                              "fixed before training (the targets' energy radius, capped by "
+                              "--reach-max); leave --reach-from out")
         if args.width:
             fcfg = dataclasses.replace(fcfg, widths=(args.width,) * len(fcfg.widths))
             ocfg = dataclasses.replace(ocfg, widths=(args.width,) * len(ocfg.widths))
