@@ -31,11 +31,11 @@ demo: $(STAMP)
 # The shipped fields (contact_deform/models/<scene>_<collider>.pt), from scratch: FEM samples
 # into data/full/ (resumable), then training. About 3 h on one core (measured, shared machine). Each .pt has its
 # commands beside it (.cmd.txt). GEN_<name> are the generator flags each model was made with.
+# jelly + sphere: one rotation (a sphere has no orientation in its contact frame), 192 locations
+# (held out 0.438; 48 locations x 2 rotations: 0.520 on the same held-out set)
 TRAIN_jelly_sphere := --shared-handles --val-by location --loss projected --depth-input --lr 0.003 --reach-max 0.07
 GEN_jelly_sphere := --scene jelly --collider sphere --configurations 5 --locations 192 --rotations 1 --depths 3 --jobs 2
 GEN_jelly_star := --scene jelly --collider star --configurations 5 --locations 16 --rotations 2 --depths 3
-# jelly + sphere: one rotation (a sphere has no orientation in its contact frame), 192 locations
-# (held out 0.438; 48 locations x 2 rotations: 0.520 on the same held-out set)
 # duck + sphere: 240 contact locations on one configuration (a location whose handles saw no
 # training contact is what the held-out samples test; at the same FEM budget, 3 x 40 gave
 # 0.856 held out, 1 x 120 0.802; 240 locations: 0.699 against 0.720 from 120 on one spread
