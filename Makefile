@@ -32,7 +32,8 @@ demo: $(STAMP)
 # into data/full/ (resumable), then training. About 3 h on one core (measured, shared machine). Each .pt has its
 # commands beside it (.cmd.txt). GEN_<name> are the generator flags each model was made with.
 # jelly + sphere: one rotation (a sphere has no orientation in its contact frame), 192 locations
-# (held out 0.438; 48 locations x 2 rotations: 0.520 on the same held-out set)
+# (held out 0.438; 48 locations x 2 rotations: 0.520 on the same held-out set; twice these
+# samples, as 6 depths or 384 locations, gained nothing: docs/STATUS.md, session 13)
 TRAIN_jelly_sphere := --shared-handles --val-by location --loss projected --depth-input --lr 0.003 --reach-max 0.07
 GEN_jelly_sphere := --scene jelly --collider sphere --configurations 5 --locations 192 --rotations 1 --depths 3 --jobs 2
 GEN_jelly_star := --scene jelly --collider star --configurations 5 --locations 16 --rotations 2 --depths 3
