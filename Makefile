@@ -33,15 +33,17 @@ demo: $(STAMP)
 # commands beside it (.cmd.txt). GEN_<name> are the generator flags each model was made with.
 # jelly + sphere: one rotation (a sphere has no orientation in its contact frame), 192 locations
 # (held out 0.438; 48 locations x 2 rotations: 0.520 on the same held-out set; twice these
-# samples, as 6 depths or 384 locations, gained nothing: docs/STATUS.md, session 13)
-TRAIN_jelly_sphere := --shared-handles --val-by location --loss projected --depth-input --lr 0.003 --reach-max 0.07
+# samples, as 6 depths or 384 locations, gained nothing: docs/STATUS.md, session 13);
+# the stiffness-oblique projector and width 128 (0.372 on that held-out set; session 14)
+TRAIN_jelly_sphere := --shared-handles --val-by location --loss projected --projection nullspace_stiffness --depth-input --lr 0.003 --reach-max 0.07 --width 128
 GEN_jelly_sphere := --scene jelly --collider sphere --configurations 5 --locations 192 --rotations 1 --depths 3 --jobs 2
 GEN_jelly_star := --scene jelly --collider star --configurations 5 --locations 16 --rotations 2 --depths 3
 # duck + sphere: 240 contact locations on one configuration (a location whose handles saw no
 # training contact is what the held-out samples test; at the same FEM budget, 3 x 40 gave
 # 0.856 held out, 1 x 120 0.802; 240 locations: 0.699 against 0.720 from 120 on one spread
-# held-out set), the shared first-layer block, validation by location
-TRAIN_duck_sphere := --shared-handles --val-by location --frame translation --loss projected --depth-input --lr 0.003 --reach-max 0.04 --epochs 400
+# held-out set), the shared first-layer block, validation by location; the stiffness-oblique
+# projector and width 128 (0.596 on that set; session 14)
+TRAIN_duck_sphere := --shared-handles --val-by location --frame translation --loss projected --projection nullspace_stiffness --depth-input --lr 0.003 --reach-max 0.04 --epochs 400 --width 128
 GEN_duck_sphere := --scene duck --collider sphere --configurations 1 --locations 240 --rotations 1 --depths 2 --jobs 2
 TRAIN_duck_fingertip := --shared-handles --val-by location
 GEN_duck_fingertip := --scene duck --collider fingertip --configurations 3 --locations 40 --rotations 1 --depths 2

@@ -34,6 +34,7 @@ train:
   max_steps_per_epoch: 100  # an epoch: a random subset of <= 100 steps (~18 ms each on CPU at 4096)
   min_steps_per_epoch: 20  # small data sets: several passes per epoch
   loss: points          # points | projected (whole samples, output in the null space of U; --loss)
+  projection: nullspace # with loss projected: nullspace (Euclidean P) | nullspace_stiffness (P_K; --projection)
   seed: 0
   device: auto          # cuda if available, else cpu
   progress: true

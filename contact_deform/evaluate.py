@@ -29,7 +29,7 @@ from . import render
 from .config import from_dict, read_yaml
 from .errors import DataError
 from .field.data import NO_CONTACT
-from .field.nullspace import NullSpaceOutput
+from .field.nullspace import PROJECTED, NullSpaceOutput
 from .geometry import Pose
 from .paths import shown
 from .heldout import (HELDOUT_MODES, HELDOUT_TEXT, heldout_gaps, heldout_plan,  # noqa: F401
@@ -54,7 +54,8 @@ class EvalSettings:
     epochs: int = 60  # baselines and sweeps trained here (quick settings)
     patience: int = 15
     max_steps_per_epoch: int = 50  # caps an epoch on large sample sets (0: a full pass)
-    widths: tuple[int, ...] = (32, 128)  # extra contact-centric sizes (not --quick)
+    widths: tuple[int, ...] = (32, 64, 128)  # extra contact-centric sizes (not --quick; the
+    #                                        checkpoint's own is not trained again)
     configuration_counts: tuple[int, ...] = (1, 2, 4, 8)
     render_samples: int = 3
     fem_timing_samples: int = 2  # held-out samples solved again here, cold (not --quick)
@@ -83,8 +84,8 @@ class _Field:
         self.reach = float(rt.reach) if rt.reach else np.inf
         self.collider, self.surface_nodes = collider, surface_nodes  # the "contact" frame's
         # a projected field's output is taken into the null space of U (nullspace.py)
-        self.nullspace = nullspace if rt.projection == "nullspace" else None
-        if rt.projection == "nullspace" and nullspace is None:
+        self.nullspace = nullspace if rt.projection in PROJECTED else None
+        if rt.projection in PROJECTED and nullspace is None:
             raise ValueError("a null-space projected field needs the scene's NullSpaceOutput")
 
     def __call__(self, s):
@@ -107,7 +108,7 @@ class _Field:
 
 def field_fn(rt, scene, collider: str) -> _Field:
     """The report's evaluation function of FieldRuntime ``rt`` for ``scene`` + ``collider``."""
-    ns = NullSpaceOutput.for_scene(scene) if rt.projection == "nullspace" else None
+    ns = NullSpaceOutput.for_scene(scene, rt.projection) if rt.projection in PROJECTED else None
     return _Field(rt, scene.subspace, scene.colliders[collider], scene.mesh.surface_nodes, ns)
 
 
@@ -185,7 +186,7 @@ def score(fn, samples: list[dict], scene, collider, timed: bool = True) -> dict:
     return out
 
 
-def reach_ceiling(samples: list[dict], scene, reach: float) -> dict:
+def reach_ceiling(samples: list[dict], scene, reach: float, stiffness: bool = False) -> dict:
     """What a field of this reach can reach at best, from the ground truth alone (a diagnostic
     of the report; no method is scored here). Per held-out sample with contact, over all tet
     nodes (as ``score``), the nodes beyond ``reach`` of the collider origin being F:
@@ -197,12 +198,15 @@ def reach_ceiling(samples: list[dict], scene, reach: float) -> dict:
       U^T d = 0 on the free dofs) by P = I - U (U^T U)^+ U^T. For a field f that is zero on F,
       min_f ||P f - d|| = min_a ||(d - U a) on F|| (choose f = d - U a inside the reach; a
       least-squares fit on F's free dofs), the error the far-field counter-displacement
-      leaves when the subspace absorbs what it can.
+      leaves when the subspace absorbs what it can;
+    - projected_stiffness (with ``stiffness``: a field trained with ``--projection
+      nullspace_stiffness``): the same least error with P_K (``_stiffness_ceiling``).
     """
     sub = scene.subspace
     ns = NullSpaceOutput.for_scene(scene)  # its C: U with the Dirichlet dofs' rows zeroed
+    nk = NullSpaceOutput.for_scene(scene, "nullspace_stiffness") if stiffness else None
     free = ns.fixed.reshape(-1) == 0.0
-    cut, proj = [], []
+    cut, proj, projk = [], [], []
     for s in samples:
         d = np.asarray(s["r"], np.float64) @ np.asarray(s["R"]).T  # world (n, 3)
         if not float(np.abs(d).max(initial=0.0)) > NO_CONTACT:
@@ -215,25 +219,63 @@ def reach_ceiling(samples: list[dict], scene, reach: float) -> dict:
         rows = np.flatnonzero(np.repeat(far, 3) & free)
         if len(rows) == 0:
             proj.append(0.0)
+            projk.append(0.0)
             continue
         A, b = ns.C[rows].toarray(), d.ravel()[rows]
         a = np.linalg.lstsq(A, b, rcond=None)[0]
         proj.append(math.sqrt(float(((b - A @ a) ** 2).sum()) / nd2))
+        if nk is not None:
+            live = np.flatnonzero(np.repeat(~far, 3) & free)
+            projk.append(_stiffness_ceiling(nk, d.ravel(), live, rows) / math.sqrt(nd2))
 
     def stats(v):
         v = v or [float("nan")]
         return {"relative_error_mean": float(np.mean(v)),
                 "relative_error_p95": float(np.percentile(v, 95))}
 
-    return {"reach_m": float(reach) if math.isfinite(reach) else None, "samples": len(cut),
-            "cut": stats(cut),
-            "projected": stats(proj)}
+    out = {"reach_m": float(reach) if math.isfinite(reach) else None, "samples": len(cut),
+           "cut": stats(cut), "projected": stats(proj)}
+    if nk is not None:
+        out["projected_stiffness"] = stats(projk)
+    return out
+
+
+def _stiffness_ceiling(nk: NullSpaceOutput, d: np.ndarray, L: np.ndarray, F: np.ndarray) -> float:
+    """min over f zero on the dofs F of ||P_K f - d|| (d (3n,) in the null space; L, F: the
+    free dofs within and beyond the reach), as a D-dimensional least squares: with g = f - d
+    (g_F = -d_F), P_K g = g - Y c, c = M U^T g. For the coefficients c, the least residual on
+    L is delta = g_L - Y_L c with G delta = r(c), G = M U_L^T, r(c) = (I - G Y_L) c - c0,
+    c0 = -M U_F^T d_F; its least norm is r^T (G G^T)^+ r, and the residual on F is
+    -(d_F + Y_F c). Minimising both over c (in the range of M, c = Q z) is linear; where
+    U_L is rank deficient (handles with no weight within the reach), r(c) must also lie in
+    the range of G: an equality constraint, solved in its null space."""
+    CT = nk.CT.tocsc()
+    Y, M = nk.Y, nk.M
+    G = M @ CT[:, L].toarray()
+    c0 = -M @ (CT[:, F] @ d[F])
+    w, V = np.linalg.eigh(G @ G.T)
+    keep = w > 1e-12 * max(float(w.max(initial=0.0)), 1e-300)
+    S = (V[:, keep] / np.sqrt(w[keep])).T  # (GG^T)^{+1/2} on its range
+    Uq, sv, _ = np.linalg.svd(M, full_matrices=False)
+    Q = Uq[:, sv > 1e-12 * max(float(sv.max(initial=0.0)), 1e-300)]  # the range of M
+    R = Q - G @ (Y[L] @ Q)  # r = R z - c0
+    A = np.vstack([S @ R, Y[F] @ Q])
+    b = np.concatenate([S @ c0, -d[F]])
+    z0, Z = np.zeros(Q.shape[1]), np.eye(Q.shape[1])
+    Nt = V[:, ~keep].T  # r must be orthogonal to these (the complement of G's range)
+    if len(Nt):
+        E, h = Nt @ R, Nt @ c0
+        z0 = np.linalg.lstsq(E, h, rcond=None)[0]
+        _, se, Vt = np.linalg.svd(E)
+        Z = Vt[int((se > 1e-10 * max(float(se.max(initial=0.0)), 1e-300)).sum()):].T
+    t = np.linalg.lstsq(A @ Z, b - A @ z0, rcond=None)[0]
+    return float(np.linalg.norm(A @ (z0 + Z @ t) - b))
 
 
 # the training choices of the evaluated checkpoint that the fields trained here copy
 # (the dense ablation, the network sizes, the configuration sweep): same recipe, quick length
 RECIPE_KEYS = ("shared_handles", "specific_decay", "val_by", "outlier_ratio", "reach_from",
-               "reach_tolerance", "reach_floor_margin", "loss", "reach_max", "lr")
+               "reach_tolerance", "reach_floor_margin", "loss", "reach_max", "lr", "projection")
 
 
 def model_recipe(meta: dict | None) -> dict:
@@ -270,7 +312,7 @@ def train_contact(samples, scene, fcfg, es: EvalSettings, collider: str,
     fcfg = dataclasses.replace(fcfg, n_handles=scene.subspace.n_handles)
     res = train_field(samples, scene.mesh, scene.subspace, fcfg, tc, frame=frame,
                       collider=scene.colliders[collider],
-                      fixed_nodes=getattr(scene, "fixed_nodes", None))
+                      fixed_nodes=getattr(scene, "fixed_nodes", None), material=scene.material)
     meta = {"reach": res.metrics["reach"], "max_displacement": res.metrics["max_displacement"],
             **res.metrics["frame_meta"]}
     return FieldRuntime(res.model, meta=meta), res.metrics
@@ -484,10 +526,13 @@ def evaluate(inp: Inputs, out: str | Path, es: EvalSettings, log=print) -> dict:
     cold = fem_inprocess(inp, 0 if es.quick else es.fem_timing_samples)
     if cold is not None:
         methods["full_fem"]["inprocess"] = cold
-    ceiling = reach_ceiling(inp.heldout, scene, fns["contact_centric"].reach)
+    stiff = getattr(fns["contact_centric"].rt, "projection", None) == "nullspace_stiffness"
+    ceiling = reach_ceiling(inp.heldout, scene, fns["contact_centric"].reach, stiffness=stiff)
     log(f"evaluate: the field's reach allows at best "
         f"{ceiling['cut']['relative_error_mean']:.3f} (cut), "
-        f"{ceiling['projected']['relative_error_mean']:.3f} (projected)")
+        f"{ceiling['projected']['relative_error_mean']:.3f} (projected)"
+        + (f", {ceiling['projected_stiffness']['relative_error_mean']:.3f} (projected, P_K)"
+           if stiff else ""))
     sizes = _network_sizes(inp, fcfg, methods["contact_centric"], es, log)
     evc = _error_vs_configurations(inp, fcfg, es, log)
 
@@ -602,7 +647,12 @@ def _ceiling_markdown(c: dict | None) -> list[str]:
             f"| projected: the best field of this reach with its output taken into the null "
             f"space of U, as the ground truth is (`--loss projected`) | "
             f"{c['projected']['relative_error_mean']:.3f} "
-            f"| {c['projected']['relative_error_p95']:.3f} |", ""]
+            f"| {c['projected']['relative_error_p95']:.3f} |",
+            *([f"| projected with P_K, oblique in the rest stiffness (`--projection "
+               f"nullspace_stiffness`, this field's projector) | "
+               f"{c['projected_stiffness']['relative_error_mean']:.3f} "
+               f"| {c['projected_stiffness']['relative_error_p95']:.3f} |"]
+              if "projected_stiffness" in c else []), ""]
 
 
 def finite_report(rep: dict) -> bool:

@@ -283,6 +283,21 @@ def test_reach_ceiling_is_the_least_error_a_field_of_that_reach_can_have(pipelin
             assert np.linalg.norm(P[:, cols] @ g - d) / np.linalg.norm(gt(s)) >= best[-1]
     assert c["projected"]["relative_error_mean"] == pytest.approx(np.mean(best), rel=1e-6)
     assert c["projected"]["relative_error_mean"] < c["cut"]["relative_error_mean"]
+    # with P_K (oblique in the rest stiffness): the same least error, P_K built densely
+    from contact_deform.fem.elastic import ElasticModel
+
+    K = ElasticModel(scene.mesh, scene.material).hessian(scene.mesh.nodes).toarray()[free][:, free]
+    Y = np.linalg.solve(K, C)
+    PK = np.eye(len(C)) - Y @ np.linalg.pinv(C.T @ Y) @ C.T
+    bestk = []
+    for s in held:
+        d = gt(s).ravel()[free]
+        cols = np.flatnonzero(np.repeat(inside(s), 3)[free])
+        f = np.linalg.lstsq(PK[:, cols], d, rcond=None)[0]
+        bestk.append(np.linalg.norm(PK[:, cols] @ f - d) / np.linalg.norm(gt(s)))
+    ck = ev.reach_ceiling(held, scene, reach, stiffness=True)
+    assert ck["projected"] == c["projected"] and "projected_stiffness" not in c
+    assert ck["projected_stiffness"]["relative_error_mean"] == pytest.approx(np.mean(bestk), rel=1e-6)
     # no reach: nothing is cut
     none = ev.reach_ceiling(held, scene, np.inf)
     assert none["reach_m"] is None

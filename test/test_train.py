@@ -187,8 +187,11 @@ def test_cli_trains_from_a_sample_directory_and_records_the_command(tmp_path, mo
     mesh, sub = toy_subspace(shape=(4, 2, 2))
     from contact_deform.colliders import Sphere
 
+    from contact_deform.fem.material import Material
+
     scene = SimpleNamespace(name="toy", variant="small", mesh=mesh, subspace=sub,
-                            digest=lambda: "feed", colliders={"sphere": Sphere(0.02)})
+                            digest=lambda: "feed", colliders={"sphere": Sphere(0.02)},
+                            material=Material(2e4, 0.4, 1000.0))
     fake = types.ModuleType("contact_deform.scenes")
     fake.build_scene = lambda name, variant="full": scene
     monkeypatch.setitem(sys.modules, "contact_deform.scenes", fake)
@@ -262,6 +265,14 @@ def test_cli_trains_from_a_sample_directory_and_records_the_command(tmp_path, mo
     assert main(argv) == 0
     rp = load_field(tmp_path / "p.pt", scene)
     assert rp.projection == "nullspace" and rp.depth_input and rp.config.depth_input
+    assert main(argv[:-1] + ["--projection", "nullspace_stiffness", "--no-progress"]) == 0
+    rk = load_field(tmp_path / "p.pt", scene)  # the stiffness-oblique projector, recorded
+    assert rk.projection == "nullspace_stiffness"
+    assert rk.meta["train_config"]["projection"] == "nullspace_stiffness"
+    # --projection without the projected loss would be ignored: refused
+    assert main(["--data", str(data), "--out", str(tmp_path / "n.pt"), "--projection",
+                 "nullspace_stiffness", "--no-progress"]) == 2
+    assert not (tmp_path / "n.pt").exists()
     assert rp.meta["train_config"]["loss"] == "projected" and rp.meta["train_config"]["lr"] == 0.003
     assert rp.reach == pytest.approx(min(0.05, rp.meta["metrics"]["reach_energy_radius"]))
     with pytest.raises(SystemExit):
@@ -401,25 +412,42 @@ def test_projected_loss_recovers_the_null_space_projection_of_an_analytic_field(
         FieldPredictor(rt, sub)
     with pytest.raises(Exception, match="loss"):
         train_field(train, mesh, sub, FieldConfig(sub.n_handles, (8,)), TrainConfig(loss="nodes"))
+    # an unknown projector, and the stiffness one without the material, are refused
+    with pytest.raises(Exception, match="projection"):
+        train_field(train, mesh, sub, FieldConfig(sub.n_handles, (8,)),
+                    TrainConfig(loss="projected", projection="orthogonal"))
+    with pytest.raises(Exception, match="material"):
+        train_field(train, mesh, sub, FieldConfig(sub.n_handles, (8,)),
+                    TrainConfig(loss="projected", projection="nullspace_stiffness"))
 
 
-def test_projected_loss_terms_match_the_reports_error():
+@pytest.mark.parametrize("projection", ["nullspace", "nullspace_stiffness"])
+def test_projected_loss_terms_match_the_reports_error(projection):
     """_Projected.terms: node = ||P u - d||^2 / ||d||^2 with u the field at the nodes within the
-    reach (0 beyond) and P the null-space projector, edge = the same over surface-edge
-    differences -- computed here from the FieldRuntime and NullSpaceOutput directly."""
+    reach (0 beyond) and P the null-space projector (Euclidean, or P_K oblique in the rest
+    stiffness), edge = the same over surface-edge differences -- computed here from the
+    FieldRuntime and NullSpaceOutput directly."""
+    from contact_deform.fem.elastic import ElasticModel
+    from contact_deform.fem.material import Material
+    from contact_deform.fem.solver import free_dof_mask
     from contact_deform.field.features import Normalisation
     from contact_deform.field.model import ContactField
+    from contact_deform.field.nullspace import NullSpaceOutput
     from contact_deform.field.train import _Projected, surface_edges
 
     mesh, sub = toy_subspace()
     samples, ns = _projected_targets(mesh, sub, synthetic_samples(mesh, sub, 2, 3, seed=4))
-    cfg = TrainConfig(**{**FAST, "loss": "projected"})
+    mat = Material(2e4, 0.4, 1000.0)
+    if projection == "nullspace_stiffness":
+        ns = NullSpaceOutput(sub.basis, free_dof_mask(mesh.n_nodes), rest=mesh.nodes,
+                             stiffness=ElasticModel(mesh, mat).hessian(mesh.nodes))
+    cfg = TrainConfig(**{**FAST, "loss": "projected", "projection": projection})
     data = build_data(samples, mesh, sub, cfg)
     torch.manual_seed(3)
     norm = Normalisation.fit(data.nodes.z, data.rel, data.nodes.r)
     model = ContactField(FieldConfig(sub.n_handles, (16, 16)), norm).eval()
     reach = 0.06
-    T = _Projected(data, mesh, sub, reach, None, norm, torch.device("cpu"))
+    T = _Projected(data, mesh, sub, reach, None, norm, torch.device("cpu"), projection, mat)
     with torch.no_grad():
         node_t, edge_t = T.terms(model, range(len(samples)), torch.as_tensor(norm.r_std, dtype=torch.float32))
     rt = FieldRuntime(model, dtype=np.float64)

@@ -3,7 +3,8 @@
     contact-deform-train --data DIR --out MODEL.pt [--config config/train.yaml]
         [--method contact_centric|dense|object_space] [--epochs N] [--width W]
         [--configurations N] [--device cpu|cuda|auto] [--seed S]
-        [--frame auto|collider|translation|contact] [--loss points|projected] [--depth-input] [--lr LR]
+        [--frame auto|collider|translation|contact] [--loss points|projected]
+        [--projection nullspace|nullspace_stiffness] [--depth-input] [--lr LR]
         [--reach-max M] [--shared-handles] [--val-by auto|configuration|location]
 
 The exact command is stored in the checkpoint (meta.command) and in MODEL.pt.cmd.txt;
@@ -28,6 +29,7 @@ from ..field.checkpoint import save_checkpoint
 from ..field.data import SampleSet
 from ..field.features import FRAMES
 from ..field.model import FieldConfig
+from ..field.nullspace import PROJECTED
 from ..field.train import LOSSES, REACH_FROM, VAL_BY, TrainConfig, train_field
 
 METHODS = ("contact_centric", "dense", "object_space")
@@ -62,6 +64,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="points (minibatches of nodes) or projected (whole samples, the output "
                         "taken into the null space of the subspace; TrainConfig.loss; default: "
                         "config)")
+    p.add_argument("--projection", choices=PROJECTED,
+                   help="with --loss projected: the projector into the null space of U "
+                        "(TrainConfig.projection; nullspace: Euclidean, nullspace_stiffness: "
+                        "oblique in the rest stiffness; default: config)")
     p.add_argument("--depth-input", action="store_true",
                    help="give the field the press depth as a 4th input (FieldConfig.depth_input)")
     p.add_argument("--lr", type=float, help="peak learning rate (TrainConfig.lr; default: config)")
@@ -109,7 +115,7 @@ def main(argv=None) -> int:
                                   ("seed", args.seed), ("outlier_ratio", args.outlier_ratio),
                                   ("val_by", args.val_by), ("reach_from", args.reach_from),
                                   ("reach_max", args.reach_max), ("loss", args.loss),
-                                  ("lr", args.lr))
+                                  ("lr", args.lr), ("projection", args.projection))
                 if v is not None}
         if args.shared_handles:
             over["shared_handles"] = True
@@ -120,6 +126,9 @@ def main(argv=None) -> int:
             raise ConfigError("--reach-from has no effect with the projected loss: its reach is "
                               "fixed before training (the targets' energy radius, capped by "
                               "--reach-max); leave --reach-from out")
+        if args.projection is not None and tcfg.loss != "projected":
+            raise ConfigError("--projection has no effect without the projected loss: add "
+                              "--loss projected (or leave --projection out)")
         if args.width:
             fcfg = dataclasses.replace(fcfg, widths=(args.width,) * len(fcfg.widths))
             ocfg = dataclasses.replace(ocfg, widths=(args.width,) * len(ocfg.widths))
@@ -157,7 +166,8 @@ def main(argv=None) -> int:
                     field_frame(meta.get("collider_params"))
             res = train_field(chosen, scene.mesh, scene.subspace, fcfg, tcfg, frame=frame,
                               collider=scene.colliders[meta["collider"]],
-                              fixed_nodes=getattr(scene, "fixed_nodes", None))
+                              fixed_nodes=getattr(scene, "fixed_nodes", None),
+                              material=getattr(scene, "material", None))
             metrics = res.metrics
             ck_meta.update(metrics=metrics, reach=metrics["reach"], **metrics["frame_meta"],
                            max_displacement=metrics["max_displacement"],

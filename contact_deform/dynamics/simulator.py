@@ -33,6 +33,7 @@ from scipy.linalg import lapack
 from .. import kernels
 from ..errors import ConfigError
 from ..field.features import CONTACT_CUTOFF
+from ..field.nullspace import PROJECTED
 from ..geometry import Pose
 from .contact import (ColliderStage, ContactInfo, PointBasis, RadialField, SurfaceContact,
                       _embed_apply, node_first_pass, taper_scalar)
@@ -98,8 +99,10 @@ class Simulator:
         self.scene = scene
         self.config = cfg = config or SimConfig.load(scene=getattr(scene, "name", None))
         self.fields = {n: (fields or {}).get(n) for n in scene.colliders}
-        self._nullspace = None  # the scene's NullSpaceOutput, built for projected fields
+        self._nullspace = {}  # the scene's NullSpaceOutput per projection, for projected fields
         self._check_projected(cfg)
+        for fld in self.fields.values():  # built now, not in the first contact step (P_K's
+            self._projector(fld)          # factorisation takes ~0.3 s on the full scenes)
         unknown = set(fields or {}) - set(scene.colliders)
         if unknown:
             raise ConfigError(f"fields for unknown colliders {sorted(unknown)}; the scene has "
@@ -385,21 +388,22 @@ class Simulator:
     def _check_projected(self, cfg: SimConfig) -> None:
         """A field whose output is projected into the null space of U (its checkpoint's
         ``projection``) needs the fields on the tet nodes, linearised: P acts on every node."""
-        if any(getattr(f, "projection", None) == "nullspace" for f in self.fields.values()) \
+        if any(getattr(f, "projection", None) in PROJECTED for f in self.fields.values()) \
                 and not (cfg.field_points == "nodes" and cfg.field_linearised):
             raise ConfigError("a null-space projected field runs on the tet nodes only: set "
                               "field_points: nodes and field_linearised: true (found "
                               f"{cfg.field_points!r}, {cfg.field_linearised!r})")
 
     def _projector(self, fld):
-        """The NullSpaceOutput of this scene for a projected field, else None."""
-        if getattr(fld, "projection", None) != "nullspace":
+        """The NullSpaceOutput of this scene for a projected field (of its projection), else None."""
+        kind = getattr(fld, "projection", None)
+        if kind not in PROJECTED:
             return None
-        if self._nullspace is None:
+        if kind not in self._nullspace:
             from ..field.nullspace import NullSpaceOutput
 
-            self._nullspace = NullSpaceOutput.for_scene(self.scene)
-        return self._nullspace
+            self._nullspace[kind] = NullSpaceOutput.for_scene(self.scene, kind)
+        return self._nullspace[kind]
 
     def _contact_stage(self, q_pred: np.ndarray, poses: dict, use_fields: bool):
         """SurfaceContact over the points a collider can reach this substep, or None."""

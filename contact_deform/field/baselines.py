@@ -23,7 +23,7 @@ from torch import nn
 from ..errors import CheckpointError, DataError
 from .checkpoint import check_scene, field_from_blob, read_checkpoint, runtime_from, save_checkpoint
 from .model import FieldRuntime
-from .nullspace import NullSpaceOutput
+from .nullspace import PROJECTED, NullSpaceOutput
 from .train import TrainConfig, resolve_device, split_groups
 
 
@@ -52,7 +52,7 @@ class FieldPredictor:
         if runtime.needs_surface and (collider is None or surface_nodes is None):
             raise ValueError("a 'contact' frame field, or one with the depth input, needs its "
                              "collider and the surface nodes")
-        if runtime.projection == "nullspace" and nullspace is None:
+        if runtime.projection in PROJECTED and nullspace is None:
             raise ValueError("a null-space projected field needs the scene's NullSpaceOutput")
 
     def predict(self, sample: dict) -> np.ndarray:
@@ -61,7 +61,7 @@ class FieldPredictor:
         surf = xs[self.surface_nodes] if self.rt.needs_surface else None
         u = self.rt.displacement(xs, self.subspace.weights, self.subspace.frames(q), R, t,
                                  surf, self.collider)
-        return self.nullspace.apply(u) if self.rt.projection == "nullspace" else u
+        return self.nullspace.apply(u) if self.rt.projection in PROJECTED else u
 
 
 def object_features(subspace, q: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -205,7 +205,8 @@ def load_predictor(path, scene):
                                       f"input, needs its scene's collider "
                                       f"{blob['meta'].get('collider')!r}")
             surf = scene.mesh.surface_nodes
-        ns = NullSpaceOutput.for_scene(scene) if rt.projection == "nullspace" else None
+        ns = (NullSpaceOutput.for_scene(scene, rt.projection) if rt.projection in PROJECTED
+              else None)
         return FieldPredictor(rt, scene.subspace, blob["meta"].get("method"), col, surf, ns)
     try:
         c = blob["config"]

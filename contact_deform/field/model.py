@@ -234,8 +234,9 @@ class FieldRuntime:
             raise ValueError(f"frame_up must be a unit vector (3,), found {meta.get('frame_up')!r}")
         if not self.frame_margin > 0:
             raise ValueError(f"frame_margin must be > 0 [m], found {meta.get('frame_margin')!r}")
-        # "nullspace": the output is taken into the null space of the subspace basis by the
-        # caller, over every node (nullspace.py; the trainer's loss "projected")
+        # "nullspace" / "nullspace_stiffness": the output is taken into the null space of the
+        # subspace basis by the caller, over every node, with the Euclidean P or the
+        # stiffness-oblique P_K (nullspace.py; the trainer's loss "projected")
         self.projection = meta.get("projection")
         if self.projection not in PROJECTIONS:
             raise ValueError(f"projection must be one of {PROJECTIONS}, found {self.projection!r}")

@@ -23,6 +23,7 @@ from ..geometry import Pose
 from .features import (CONTACT_CUTOFF, CONTACT_MARGIN, FRAMES, UP, Normalisation,
                        contact_direction, contact_frame, frame_rotation, relative_frames)
 from .model import ContactField, FieldConfig
+from .nullspace import PROJECTED
 
 
 VAL_BY = ("auto", "configuration", "location")  # TrainConfig.val_by
@@ -87,6 +88,11 @@ class TrainConfig:
     # fixed before training, min(energy radius, reach_max); the checkpoint records
     # projection: nullspace, and the run time and the report project its output.
     loss: str = "points"
+    # With loss "projected": the projector (nullspace.py, recorded as the checkpoint's
+    # projection): "nullspace" (Euclidean, P u = u - U (U^T U)^+ U^T u) or
+    # "nullspace_stiffness" (P_K, oblique in the rest stiffness: the far part as the elastic
+    # response to the constraint's forces; needs the scene's material, train_field material=)
+    projection: str = "nullspace"
     seed: int = 0
     device: str = "auto"  # auto: cuda if available, else cpu
     progress: bool = True
@@ -435,7 +441,7 @@ REACH_FROM = ("energy", "validation")  # TrainConfig.reach_from
 
 def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainConfig,
                 log=None, frame: str = "collider", collider_radius: float = 0.0,
-                collider=None, fixed_nodes=None) -> TrainResult:
+                collider=None, fixed_nodes=None, material=None) -> TrainResult:
     """Train a contact field on ``samples`` (a SampleSet or any sequence of sample dicts).
     collider_radius: the collider's bounding radius about its origin [m], the least reach
     ``reach_from: validation`` may choose (with ``reach_floor_margin``); collider: the
@@ -453,6 +459,12 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
         raise DataError(f"TrainConfig.reach_from must be one of {REACH_FROM}, found {cfg.reach_from!r}")
     if cfg.loss not in LOSSES:
         raise DataError(f"TrainConfig.loss must be one of {LOSSES}, found {cfg.loss!r}")
+    if cfg.projection not in PROJECTED:
+        raise DataError(f"TrainConfig.projection must be one of {PROJECTED}, found "
+                        f"{cfg.projection!r}")
+    if cfg.loss == "projected" and cfg.projection == "nullspace_stiffness" and material is None:
+        raise DataError("projection 'nullspace_stiffness' needs the scene's material "
+                        "(train_field material=)")
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     t0 = time.perf_counter()
@@ -474,7 +486,7 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
         model.add_shared_block()
     if projected:
         return train_projected(data, mesh, subspace, model, norm, val_s, cfg, log, frame, floor,
-                               fixed_nodes, rng, t0, dev)
+                               fixed_nodes, rng, t0, dev, material)
     Ttr = _Tensors(data, tr_s, norm, dev)
     Tva = _Tensors(data, val_s, norm, dev) if val_s.any() else None
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -533,19 +545,28 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
 
 class _Projected:
     """Whole-sample tensors of ``loss: projected``: per sample, the nodes within the reach
-    (their normalised z, weight rows), the target d (n, 3) world, the frame R_f; and P's
-    factors (nullspace.py) over the free dofs."""
+    (their normalised z, weight rows), the target d (n, 3) world, the frame R_f; and the
+    projector's factors (nullspace.py: P u = u - Y M U^T u) over the free dofs."""
 
-    def __init__(self, data: FieldData, mesh, subspace, reach: float, fixed_nodes, norm, dev):
+    def __init__(self, data: FieldData, mesh, subspace, reach: float, fixed_nodes, norm, dev,
+                 projection: str = "nullspace", material=None):
         from ..fem.solver import free_dof_mask
         from .nullspace import NullSpaceOutput
 
         n = mesh.n_nodes
-        ns = NullSpaceOutput(subspace.basis, free_dof_mask(n, fixed_nodes))
+        K = None
+        if projection == "nullspace_stiffness":
+            from ..fem.elastic import ElasticModel
+
+            K = ElasticModel(mesh, material).hessian(mesh.nodes, project=True)
+        ns = NullSpaceOutput(subspace.basis, free_dof_mask(n, fixed_nodes), stiffness=K,
+                             rest=mesh.nodes)
         f64 = dict(dtype=torch.float64, device=dev)
         self.n = n
         self.C = torch.as_tensor(ns.C.toarray(), **f64)  # (3n, D), zero rows on fixed dofs
-        self.Ginv = torch.as_tensor(ns.Ginv, **f64)
+        # (D, D'): a = M U^T u as rows (Ginv itself for P, the op of the fields shipped before)
+        self.MT = torch.as_tensor(ns.Ginv if K is None else ns.M.T, **f64)
+        self.Y = self.C if K is None else torch.as_tensor(ns.Y, **f64)
         self.free = torch.as_tensor(1.0 - ns.fixed.reshape(-1), **f64)  # (3n,)
         self.edges = torch.as_tensor(surface_edges(mesh.faces), dtype=torch.long, device=dev)
         p = data.nodes  # every node of every sample (far_fraction 1), grouped by sample
@@ -586,8 +607,8 @@ class _Projected:
         B = len(ids)
         u = torch.zeros(B * self.n, 3, dtype=torch.float64, device=zn.device)
         u = u.index_put((sid * self.n + node,), u_pts.double()).reshape(B, 3 * self.n)
-        a = (u @ self.C) @ self.Ginv  # (B, D) = (U^T U)^+ U^T u (Ginv symmetric)
-        pu = ((u - a @ self.C.T) * self.free).reshape(B, self.n, 3)  # P u
+        a = (u @ self.C) @ self.MT  # (B, D') = rows of M U^T u (M: (U^T U)^+ or (U^T Y)^+)
+        pu = ((u - a @ self.Y.T) * self.free).reshape(B, self.n, 3)  # P u
         d = self.d[idx].double()
         e = pu - d
         ea, eb = self.edges[:, 0], self.edges[:, 1]
@@ -598,7 +619,7 @@ class _Projected:
 
 def train_projected(data: FieldData, mesh, subspace, model: ContactField, norm: Normalisation,
                     val_s: np.ndarray, cfg: TrainConfig, log, frame: str, floor: float,
-                    fixed_nodes, rng, t0: float, dev) -> TrainResult:
+                    fixed_nodes, rng, t0: float, dev, material=None) -> TrainResult:
     """``loss: projected`` (TrainConfig.loss): whole samples, the field's output taken into
     the null space of U (nullspace.py, Sec. 4.3), each sample's node and surface-edge terms
     relative to its own size (node: ||P u - d||^2 / ||d||^2, the report's error squared; edge:
@@ -610,7 +631,7 @@ def train_projected(data: FieldData, mesh, subspace, model: ContactField, norm: 
     reach = data.reach if cfg.reach_max is None else min(data.reach, float(cfg.reach_max))
     reach = max(reach, floor)
     tr_mask = ~val_s
-    T = _Projected(data, mesh, subspace, reach, fixed_nodes, norm, dev)
+    T = _Projected(data, mesh, subspace, reach, fixed_nodes, norm, dev, cfg.projection, material)
     r_std = torch.as_tensor(norm.r_std, dtype=torch.float32, device=dev)
     tr_ids = np.flatnonzero(tr_mask & T.has)
     va_ids = np.flatnonzero(val_s & T.has)
@@ -666,7 +687,7 @@ def train_projected(data: FieldData, mesh, subspace, model: ContactField, norm: 
         if ep.end(model, epoch, rec, score, sums, "val_rel_mean"):
             break
     ep.restore(model)
-    meta = {**data.frame_meta, "projection": "nullspace"}
+    meta = {**data.frame_meta, "projection": cfg.projection}
     metrics = {"best_epoch": ep.best_epoch, "epochs_run": len(ep.history), "loss": "projected",
                "train": split_error(tr_ids), "val": split_error(va_ids),
                "n_samples": data.n_samples, "n_train_samples": int(tr_mask.sum()),
