@@ -34,8 +34,9 @@ demo: $(STAMP)
 # jelly + sphere: one rotation (a sphere has no orientation in its contact frame), 192 locations
 # (held out 0.438; 48 locations x 2 rotations: 0.520 on the same held-out set; twice these
 # samples, as 6 depths or 384 locations, gained nothing: docs/STATUS.md, session 13);
-# the stiffness-oblique projector and width 128 (0.372 on that held-out set; session 14)
-TRAIN_jelly_sphere := --shared-handles --val-by location --loss projected --projection nullspace_stiffness --depth-input --lr 0.003 --reach-max 0.07 --width 128
+# the stiffness-oblique projector and 3 hidden layers of 128 (0.350 on that held-out set;
+# 0.372 with 2 layers; session 14)
+TRAIN_jelly_sphere := --shared-handles --val-by location --loss projected --projection nullspace_stiffness --depth-input --lr 0.003 --reach-max 0.07 --width 128 --layers 3
 GEN_jelly_sphere := --scene jelly --collider sphere --configurations 5 --locations 192 --rotations 1 --depths 3 --jobs 2
 GEN_jelly_star := --scene jelly --collider star --configurations 5 --locations 16 --rotations 2 --depths 3
 # duck + sphere: 240 contact locations on one configuration (a location whose handles saw no

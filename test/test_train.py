@@ -269,6 +269,13 @@ def test_cli_trains_from_a_sample_directory_and_records_the_command(tmp_path, mo
     rk = load_field(tmp_path / "p.pt", scene)  # the stiffness-oblique projector, recorded
     assert rk.projection == "nullspace_stiffness"
     assert rk.meta["train_config"]["projection"] == "nullspace_stiffness"
+    # --layers: that many hidden layers, each --width wide; fewer than one is refused
+    assert main(["--data", str(data), "--out", str(tmp_path / "l.pt"), "--epochs", "1",
+                 "--layers", "3", "--width", "8", "--no-progress"]) == 0
+    assert load_field(tmp_path / "l.pt", scene).config.widths == (8, 8, 8)
+    assert main(["--data", str(data), "--out", str(tmp_path / "l0.pt"), "--layers", "0",
+                 "--no-progress"]) == 2
+    assert not (tmp_path / "l0.pt").exists()
     # --projection without the projected loss would be ignored: refused
     assert main(["--data", str(data), "--out", str(tmp_path / "n.pt"), "--projection",
                  "nullspace_stiffness", "--no-progress"]) == 2

@@ -1,7 +1,7 @@
 """contact-deform-train: train a contact field (or a baseline) on a sample directory.
 
     contact-deform-train --data DIR --out MODEL.pt [--config config/train.yaml]
-        [--method contact_centric|dense|object_space] [--epochs N] [--width W]
+        [--method contact_centric|dense|object_space] [--epochs N] [--width W] [--layers L]
         [--configurations N] [--device cpu|cuda|auto] [--seed S]
         [--frame auto|collider|translation|contact] [--loss points|projected]
         [--projection nullspace|nullspace_stiffness] [--depth-input] [--lr LR]
@@ -43,6 +43,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--method", choices=METHODS, default="contact_centric")
     p.add_argument("--epochs", type=int)
     p.add_argument("--width", type=int, help="width of every hidden layer")
+    p.add_argument("--layers", type=int,
+                   help="number of hidden layers (FieldConfig.widths; default: config, 2 as in "
+                        "Sec. 4.1), each --width wide (or the config's first width)")
     p.add_argument("--configurations", type=int,
                    help="train on the first N object configurations only")
     p.add_argument("--device", help="cpu, cuda or auto (default: config, auto)")
@@ -129,6 +132,10 @@ def main(argv=None) -> int:
         if args.projection is not None and tcfg.loss != "projected":
             raise ConfigError("--projection has no effect without the projected loss: add "
                               "--loss projected (or leave --projection out)")
+        if args.layers is not None:
+            if args.layers < 1:
+                raise ConfigError(f"--layers must be >= 1, found {args.layers}")
+            fcfg = dataclasses.replace(fcfg, widths=(fcfg.widths[0],) * args.layers)
         if args.width:
             fcfg = dataclasses.replace(fcfg, widths=(args.width,) * len(fcfg.widths))
             ocfg = dataclasses.replace(ocfg, widths=(args.width,) * len(ocfg.widths))
