@@ -77,6 +77,14 @@ class NullSpaceOutput:
     def for_scene(cls, scene, projection: str = "nullspace") -> "NullSpaceOutput":
         """The scene's projector of kind ``projection`` (PROJECTED); "nullspace_stiffness"
         uses the stiffness of the scene's material at the rest shape."""
+        return cls.build(scene.subspace.basis, scene.mesh, scene.fixed_nodes, projection,
+                         scene.material)
+
+    @classmethod
+    def build(cls, basis, mesh, fixed_nodes, projection: str = "nullspace",
+              material=None) -> "NullSpaceOutput":
+        """The projector of kind ``projection`` for ``basis`` on ``mesh`` with Dirichlet nodes
+        ``fixed_nodes``; "nullspace_stiffness" needs ``material`` (its rest stiffness)."""
         from ..fem.solver import free_dof_mask
 
         if projection not in PROJECTED:
@@ -85,9 +93,10 @@ class NullSpaceOutput:
         if projection == "nullspace_stiffness":
             from ..fem.elastic import ElasticModel
 
-            K = ElasticModel(scene.mesh, scene.material).hessian(scene.mesh.nodes, project=True)
-        return cls(scene.subspace.basis, free_dof_mask(scene.mesh.n_nodes, scene.fixed_nodes),
-                   stiffness=K, rest=scene.mesh.nodes)
+            if material is None:
+                raise ValueError("the stiffness projector needs the material")
+            K = ElasticModel(mesh, material).hessian(mesh.nodes, project=True)
+        return cls(basis, free_dof_mask(mesh.n_nodes, fixed_nodes), stiffness=K, rest=mesh.nodes)
 
     def coefficients(self, u: np.ndarray) -> np.ndarray:
         """(D,) a = M U^T u over the free dofs (M = (U^T U)^+, or (U^T K^-1 U)^+ for P_K)."""

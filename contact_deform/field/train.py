@@ -550,23 +550,17 @@ class _Projected:
 
     def __init__(self, data: FieldData, mesh, subspace, reach: float, fixed_nodes, norm, dev,
                  projection: str = "nullspace", material=None):
-        from ..fem.solver import free_dof_mask
         from .nullspace import NullSpaceOutput
 
         n = mesh.n_nodes
-        K = None
-        if projection == "nullspace_stiffness":
-            from ..fem.elastic import ElasticModel
-
-            K = ElasticModel(mesh, material).hessian(mesh.nodes, project=True)
-        ns = NullSpaceOutput(subspace.basis, free_dof_mask(n, fixed_nodes), stiffness=K,
-                             rest=mesh.nodes)
+        ns = NullSpaceOutput.build(subspace.basis, mesh, fixed_nodes, projection, material)
         f64 = dict(dtype=torch.float64, device=dev)
         self.n = n
         self.C = torch.as_tensor(ns.C.toarray(), **f64)  # (3n, D), zero rows on fixed dofs
+        euclidean = ns.kind == "nullspace"
         # (D, D'): a = M U^T u as rows (Ginv itself for P, the op of the fields shipped before)
-        self.MT = torch.as_tensor(ns.Ginv if K is None else ns.M.T, **f64)
-        self.Y = self.C if K is None else torch.as_tensor(ns.Y, **f64)
+        self.MT = torch.as_tensor(ns.Ginv if euclidean else ns.M.T, **f64)
+        self.Y = self.C if euclidean else torch.as_tensor(ns.Y, **f64)
         self.free = torch.as_tensor(1.0 - ns.fixed.reshape(-1), **f64)  # (3n,)
         self.edges = torch.as_tensor(surface_edges(mesh.faces), dtype=torch.long, device=dev)
         p = data.nodes  # every node of every sample (far_fraction 1), grouped by sample
