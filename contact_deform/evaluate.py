@@ -93,12 +93,12 @@ class _Field:
         xs = self.sub.deform(q)
         surf = xs[self.surface_nodes] if self.rt.needs_surface else None
         # the field's frame and depth input (features.py)
-        R, depth = self.rt.surface_inputs(np.asarray(s["R"]), t, surf, self.collider)
+        R, depth, direction = self.rt.surface_inputs(np.asarray(s["R"]), t, surf, self.collider)
         z = (xs - t) @ R  # collider frame (Eq. 2)
         live = np.flatnonzero(np.einsum("ij,ij->i", z, z) <= self.reach ** 2)
         u = np.zeros_like(xs)
         if len(live):
-            self.rt.prepare(self.sub.frames(q), R, t, depth)
+            self.rt.prepare(self.sub.frames(q), R, t, depth, direction)
             r, _ = self.rt.evaluate(z[live], self.W[live])
             u[live] = r @ R.T
             if self.nullspace is not None:

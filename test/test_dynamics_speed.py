@@ -547,3 +547,36 @@ def test_depth_input_field_is_prepared_with_the_press_depth_of_the_predicted_sur
         assert ref > 0.0  # the ball is pressed in
         assert seen[-1] == pytest.approx(ref, abs=1e-12)
         assert rt.depth == pytest.approx(ref, abs=1e-12)
+
+
+@pytest.mark.parametrize("points", ["nodes", "surface"])
+def test_direction_input_field_is_prepared_with_the_contact_direction_of_the_predicted_surface(points):
+    """A field with the direction input (FieldConfig.direction_input) gets, each substep, the
+    press depth and the contact direction (features.field_direction) of the collider against
+    the subspace surface nodes at the predicted state, in its frame (the collider's: R^T e)."""
+    import torch
+
+    from contact_deform.field.features import Normalisation, field_direction
+    from contact_deform.field.model import ContactField, FieldConfig, FieldRuntime
+
+    torch.manual_seed(0)
+    nrm = Normalisation(np.array([0, 0, 0, 0.01, 0, 0, 0]),
+                        np.array([0.02, 0.02, 0.02, 0.005, 0.5, 0.5, 0.5]),
+                        np.zeros((8, 12)), np.ones((8, 12)), np.full(3, 0.002))
+    rt = FieldRuntime(ContactField(FieldConfig(8, (8, 8), depth_input=True, direction_input=True),
+                                   nrm), dtype=np.float64,
+                      meta={"reach": 0.04, "max_displacement": 0.004})
+    seen = []
+    prepare = rt.prepare
+    rt.prepare = lambda F, R, t, depth=None, direction=None: (
+        seen.append((depth, direction)), prepare(F, R, t, depth, direction))[1]
+    for t in ([0.0, 0.0, 0.076], [0.056, 0.0, 0.03], [0.005, -0.004, 0.074]):
+        pose = Pose(axis_angle_to_matrix([0.2, 0.1, 0.4]), t)
+        sim, contact, q = _stage(points, rt, pose)
+        nodes = (sim._B_nodes @ q + sim._o_nodes).reshape(-1, 3)
+        depth, e = field_direction(sim.scene.colliders["ball"], pose.R, pose.t,
+                                   nodes[sim.scene.mesh.surface_nodes])
+        assert depth > 0.0 and abs(np.linalg.norm(e) - 1.0) < 1e-12
+        assert seen[-1][0] == pytest.approx(depth, abs=1e-12)
+        np.testing.assert_allclose(seen[-1][1], e @ pose.R, atol=1e-12)
+        np.testing.assert_allclose(rt.direction, e @ pose.R, atol=1e-12)

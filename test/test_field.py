@@ -653,3 +653,128 @@ def test_training_points_carry_their_samples_depth():
     norm = fit_normalisation(data, mask)
     assert norm.z_mean.shape == (4,) and norm.z_mean[3] == pytest.approx(data.nodes.z[:, 3].mean())
     assert norm.z_std[3] == pytest.approx(data.nodes.z[:, 3].std())
+
+
+def _direction_field(H, seed=0):
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    nrm = Normalisation(np.concatenate([rng.normal(size=3) * 0.1, [0.01], [0.1, -0.2, 0.3]]),
+                        np.concatenate([rng.uniform(0.05, 0.2, 3), [0.005], [0.4, 0.5, 0.6]]),
+                        rng.normal(size=(H, 12)), rng.uniform(0.5, 2, (H, 12)),
+                        np.array([0.01, 0.02, 0.03]))
+    m = ContactField(FieldConfig(H, (16, 12), depth_input=True, direction_input=True), nrm)
+    with torch.no_grad():
+        for p in m.parameters():
+            p.mul_(3.0)
+    return m
+
+
+def test_direction_input_field_folds_the_direction_into_the_bias_and_keeps_its_gradients(tmp_path):
+    """FieldConfig.direction_input: the runtime with prepare(..., depth, direction) equals the
+    network on [z ; depth ; direction]; dr/dz and dr/dq match finite differences with both
+    held; prepare refuses a missing direction; the checkpoint round trip keeps it; the
+    direction without the depth, and a 4-input normalisation for a 7-input network, are
+    refused."""
+    from contact_deform.errors import ConfigError
+
+    mesh, sub = toy_subspace()
+    m = _direction_field(sub.n_handles)
+    rng = np.random.default_rng(7)
+    q = sub.rest_state() + rng.normal(size=sub.n_dof) * 0.02
+    R, t = pose()
+    z = (sub.deform(q) - t) @ R
+    rel = relative_frames(sub.frames(q), R, t)
+    rt = FieldRuntime(m, dtype=np.float64)
+    assert rt.direction_input and rt.depth_input and rt.needs_surface
+    outs = []
+    for e in (np.array([0.0, 0.0, -1.0]), np.array([0.6, 0.0, -0.8])):
+        zd = np.hstack([z, np.full((len(z), 1), 0.008), np.tile(e, (len(z), 1))])
+        with torch.no_grad():
+            ref = m.double()(torch.tensor(zd), torch.tensor(rel),
+                             torch.tensor(sub.weights.toarray())).numpy()
+            m.float()
+        rt.prepare(sub.frames(q), R, t, 0.008, e)
+        r, drdz = rt.evaluate(z, sub.weights, grad=True)
+        np.testing.assert_allclose(r, ref, atol=1e-6 * np.abs(ref).max(), rtol=0)
+        eps = 1e-6
+        fd = np.stack([(rt.evaluate(z + eps * u, sub.weights)[0] - rt.evaluate(z - eps * u, sub.weights)[0])
+                       / (2 * eps) for u in np.eye(3)], axis=-1)
+        np.testing.assert_allclose(drdz, fd, atol=1e-7 * np.abs(fd).max() + 1e-9)
+        outs.append(r)
+    assert np.abs(outs[0] - outs[1]).max() > 1e-3 * np.abs(outs[0]).max()  # the direction matters
+    e = np.array([0.6, 0.0, -0.8])
+
+    def f(qq):
+        rt.prepare(sub.frames(qq), R, t, 0.008, e)
+        return rt.evaluate((sub.deform(qq) - t) @ R, sub.weights)[0]
+    eps = 1e-6
+    Jfd = np.stack([(f(q + eps * u) - f(q - eps * u)) / (2 * eps) for u in np.eye(sub.n_dof)], -1)
+    f(q)
+    np.testing.assert_allclose(rt.jacobian_q(sub.basis, sub), Jfd, atol=1e-7 * np.abs(Jfd).max())
+    with pytest.raises(ValueError, match="direction"):
+        rt.prepare(sub.frames(q), R, t, 0.008)
+    path = save_checkpoint(tmp_path / "e.pt", m, m.config, m.normalisation(), _meta())
+    rt2 = load_field(path, dtype=np.float64)
+    assert rt2.direction_input
+    rt2.prepare(sub.frames(q), R, t, 0.008, e)
+    np.testing.assert_allclose(rt2.evaluate(z, sub.weights)[0], outs[1], atol=1e-6 * np.abs(outs[1]).max())
+    with pytest.raises(ConfigError, match="needs depth_input"):
+        FieldConfig(sub.n_handles, (4,), direction_input=True)
+    with pytest.raises(ConfigError, match="point inputs"):
+        ContactField(FieldConfig(sub.n_handles, (4,), depth_input=True, direction_input=True),
+                     _depth_field(sub.n_handles).normalisation())
+
+
+def test_field_direction_points_to_the_pressed_surface_and_training_carries_it():
+    """features.field_direction: the depth of press_depth and, pressing a plane from above, the
+    direction straight down (the contact-weighted centroid below the centre), for any pose of
+    a sphere; with no surface point in the weights' cutoff, the direction to the nearest point.
+    build_data + with_direction_input: every point carries its sample's direction in the
+    field's frame (the collider frame: R^T e), and fit_normalisation appends its statistics."""
+    from contact_deform.colliders import Sphere
+    from contact_deform.field.features import field_direction, press_depth
+    from contact_deform.field.train import (TrainConfig, build_data, fit_normalisation,
+                                            with_depth_input, with_direction_input)
+
+    g = np.linspace(-0.03, 0.03, 13)
+    X, Y = np.meshgrid(g, g)
+    plane = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], 1)
+    ball = Sphere(0.02)
+    R = axis_angle_to_matrix([0.3, -0.2, 0.5])
+    for h in (0.015, 0.019):
+        depth, e = field_direction(ball, R, np.array([0.0, 0.0, h]), plane)
+        assert depth == pytest.approx(press_depth(ball, R, np.array([0.0, 0.0, h]), plane), abs=1e-15)
+        np.testing.assert_allclose(e, [0.0, 0.0, -1.0], atol=1e-9)
+    far = np.array([0.5, 0.0, 0.3])  # no point within the cutoff: the nearest grid point
+    _, e = field_direction(ball, np.eye(3), far, plane)
+    v = plane[np.argmin(np.linalg.norm(plane - far, axis=1))] - far
+    np.testing.assert_allclose(e, v / np.linalg.norm(v), atol=1e-12)
+    assert field_direction(ball, np.eye(3), far, np.zeros((0, 3)))[1].tolist() == [0.0, 0.0, 0.0]
+
+    mesh, sub = toy_subspace(shape=(6, 3, 3))
+    ball = Sphere(0.03)
+    rng = np.random.default_rng(8)
+    samples = []
+    for k in range(4):
+        q = sub.rest_state() + rng.normal(size=sub.n_dof) * 0.002
+        xs = sub.deform(q)
+        node = int(mesh.surface_nodes[k * 7])
+        Rk = axis_angle_to_matrix(rng.normal(size=3) * 0.5)
+        t = xs[node] + np.array([0.0, 0.0, 0.02 + 0.003 * k])
+        samples.append(dict(q=q, R=Rk, t=t, r=np.zeros((mesh.n_nodes, 3), np.float32),
+                            depth=0.01, contact_node=node, config_index=k, index=k))
+    cfg = TrainConfig(progress=False)
+    data = build_data(samples, mesh, sub, cfg, "collider", ball)
+    with pytest.raises(DataError, match="with_depth_input first"):
+        with_direction_input(data)
+    data = with_direction_input(with_depth_input(data))
+    assert data.nodes.z.shape[1] == 7 and data.edges_b.z.shape[1] == 7
+    for k, s in enumerate(samples):
+        _, e = field_direction(ball, s["R"], s["t"], sub.deform(s["q"])[mesh.surface_nodes])
+        np.testing.assert_allclose(data.direction[k], e @ s["R"], atol=1e-12)
+        np.testing.assert_allclose(data.nodes.z[data.nodes.sid == k, 4:7],
+                                   np.tile(e @ s["R"], ((data.nodes.sid == k).sum(), 1)), atol=0)
+    norm = fit_normalisation(data, np.ones(len(samples), bool))
+    assert norm.z_mean.shape == (7,)
+    np.testing.assert_allclose(norm.z_mean[4:], data.nodes.z[:, 4:].mean(0), atol=1e-12)
+    np.testing.assert_allclose(norm.z_std[4:], np.maximum(data.nodes.z[:, 4:].std(0), 0.05), atol=1e-12)

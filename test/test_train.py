@@ -276,6 +276,17 @@ def test_cli_trains_from_a_sample_directory_and_records_the_command(tmp_path, mo
     assert main(["--data", str(data), "--out", str(tmp_path / "l0.pt"), "--layers", "0",
                  "--no-progress"]) == 2
     assert not (tmp_path / "l0.pt").exists()
+    # --direction-input: recorded, in the translation frame; refused without --depth-input and
+    # in the contact frame (where it is constant)
+    assert main(argv[:-1] + ["--direction-input", "--frame", "translation", "--no-progress"]) == 0
+    rd = load_field(tmp_path / "p.pt", scene)
+    assert rd.direction_input and rd.config.direction_input and rd.frame == "translation"
+    for extra in (["--frame", "contact"], []):
+        out = tmp_path / "d_bad.pt"
+        bad = ["--data", str(data), "--out", str(out), "--epochs", "1", "--direction-input",
+               "--no-progress"] + (["--depth-input"] + extra if extra else [])
+        assert main(bad) == 2
+        assert not out.exists()
     # --projection without the projected loss would be ignored: refused
     assert main(["--data", str(data), "--out", str(tmp_path / "n.pt"), "--projection",
                  "nullspace_stiffness", "--no-progress"]) == 2

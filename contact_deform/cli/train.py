@@ -73,6 +73,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "oblique in the rest stiffness; default: config)")
     p.add_argument("--depth-input", action="store_true",
                    help="give the field the press depth as a 4th input (FieldConfig.depth_input)")
+    p.add_argument("--direction-input", action="store_true",
+                   help="also give the field the contact direction in its frame as 3 more "
+                        "inputs (FieldConfig.direction_input; needs --depth-input; not with "
+                        "the 'contact' frame, where it is constant)")
     p.add_argument("--lr", type=float, help="peak learning rate (TrainConfig.lr; default: config)")
     p.add_argument("--frame", choices=("auto",) + FRAMES, default="auto",
                    help="the field's frame (auto: the config's frames entry for the scene/"
@@ -143,6 +147,11 @@ def main(argv=None) -> int:
             fcfg = dataclasses.replace(fcfg, sparse=False)
         if args.depth_input:
             fcfg = dataclasses.replace(fcfg, depth_input=True)
+        if args.direction_input:
+            if not fcfg.depth_input:
+                raise ConfigError("--direction-input needs --depth-input (the direction "
+                                  "follows the depth among the field's inputs)")
+            fcfg = dataclasses.replace(fcfg, direction_input=True)
 
         samples = SampleSet(args.data)
         meta = samples.meta
@@ -171,6 +180,10 @@ def main(argv=None) -> int:
             if frame == "auto":
                 frame = frames_cfg.get(f"{meta['scene']}/{meta['collider']}") or \
                     field_frame(meta.get("collider_params"))
+            if fcfg.direction_input and frame == "contact":
+                raise ConfigError("--direction-input has no effect in the 'contact' frame (the "
+                                  "direction is its e3, the same in every sample): choose "
+                                  "--frame collider or translation, or leave it out")
             res = train_field(chosen, scene.mesh, scene.subspace, fcfg, tcfg, frame=frame,
                               collider=scene.colliders[meta["collider"]],
                               fixed_nodes=getattr(scene, "fixed_nodes", None),

@@ -501,7 +501,7 @@ class Simulator:
             # the field's frame: the collider's (Eq. 2), the world axes ("translation"), or
             # the "contact" frame from x_s's surface nodes near the collider at the predicted
             # state, held for the substep (features.contact_frame)
-            depth = None
+            depth = direction = None
             if getattr(fld, "needs_surface", False):
                 # only surface nodes within radius + the weights' cutoff carry weight
                 # (features.surface_contact_frame), and the depth's minimum of phi is near
@@ -510,14 +510,16 @@ class Simulator:
                 margin = getattr(fld, "frame_margin", 0.0)
                 if in_reach is not None and reach >= col.radius + CONTACT_CUTOFF * margin:
                     sn = np.flatnonzero(in_reach & self._surf_mask)
-                # the frame and the press depth into x_s at the predicted state, held for
-                # the substep (one SDF evaluation for both: FieldRuntime.surface_inputs)
-                Rf, depth = fld.surface_inputs(pose.R, pose.t, nodes[sn], col)
+                # the frame, the press depth (and the direction) into x_s at the predicted
+                # state, held for the substep (FieldRuntime.surface_inputs)
+                Rf, depth, direction = fld.surface_inputs(pose.R, pose.t, nodes[sn], col)
                 st.Rf = np.asarray(Rf, float)
             else:
                 fr = getattr(fld, "field_rotation", None)
                 st.Rf = np.asarray(fr(pose.R), float) if callable(fr) else pose.R
-            if depth is not None:
+            if direction is not None:
+                fld.prepare(frames, st.Rf, pose.t, depth, direction)
+            elif depth is not None:
                 fld.prepare(frames, st.Rf, pose.t, depth)
             else:
                 fld.prepare(frames, st.Rf, pose.t)

@@ -184,6 +184,37 @@ def press_depth(collider, R: np.ndarray, t: np.ndarray, points) -> float:
     return -float(np.min(phi))
 
 
+def contact_direction_or_nearest(points: np.ndarray, phi: np.ndarray, t) -> np.ndarray:
+    """(3,) world unit vector: ``contact_direction`` of the surface points (k, 3) at signed
+    distances phi (k,) where a point is within the weights' cutoff, else the direction from
+    t to the nearest point (least phi); zeros with no point (nothing in reach). The input of
+    a field with FieldConfig.direction_input, alike in training (``train.build_data``, all
+    surface nodes) and at run time (``field_direction``, those near the collider)."""
+    if len(phi) == 0:
+        return np.zeros(3)
+    e = contact_direction(points, phi, t)
+    if e is None:
+        v = np.asarray(points, np.float64)[int(np.argmin(phi))] - np.asarray(t, np.float64)
+        nv = float(np.linalg.norm(v))
+        e = v / nv if nv > 1e-12 else np.zeros(3)
+    return np.asarray(e, np.float64)
+
+
+def field_direction(collider, R: np.ndarray, t: np.ndarray, points) -> tuple[float, np.ndarray]:
+    """(press depth, contact direction (3,) world) of ``collider`` at pose (R, t) against the
+    object's surface nodes ``points`` (k, 3) world (of x_s), from one SDF evaluation: the
+    depth of ``press_depth`` and the direction of ``contact_direction_or_nearest``. Our
+    input, not the paper's (FieldConfig.direction_input): a field in the collider or world
+    axes sees which way the pressed surface faces (on the duck: held-out error 0.577 and
+    0.568 against 0.596 and 0.601 without, two seeds each; docs/STATUS.md, session 15)."""
+    if points is None or len(points) == 0:
+        return 0.0, np.zeros(3)
+    pts = np.asarray(points, np.float64)
+    t = np.asarray(t, np.float64)
+    phi = collider.sdf_world(Pose(np.asarray(R, np.float64), t), pts)[0]
+    return -float(np.min(phi)), contact_direction_or_nearest(pts, phi, t)
+
+
 def collider_points(x: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """(k, 3) z = R^T (x - t): world points x (k, 3) in the collider frame (Eq. 2)."""
     return (np.asarray(x) - t) @ R
@@ -313,6 +344,18 @@ class Normalisation:
         return dataclasses.replace(
             self, z_mean=np.append(np.asarray(self.z_mean)[:3], float(d.mean()) if len(d) else 0.0),
             z_std=np.append(np.asarray(self.z_std)[:3], sd if sd > 1e-9 else 1e-3))
+
+    def with_direction(self, direction: np.ndarray) -> "Normalisation":
+        """This normalisation (with the depth's already appended) with the contact
+        direction's per-component mean and std (over ``direction`` (P, 3), one row per
+        training point; std at least 0.05) appended: inputs 5 to 7 (FieldConfig.direction_input)."""
+        if np.asarray(self.z_mean).shape != (4,):
+            raise ValueError("with_direction: append the depth's statistics first (with_depth)")
+        e = np.asarray(direction, np.float64).reshape(-1, 3)
+        m = e.mean(axis=0) if len(e) else np.zeros(3)
+        sd = np.maximum(e.std(axis=0), 0.05) if len(e) else np.ones(3)
+        return dataclasses.replace(self, z_mean=np.concatenate([self.z_mean, m]),
+                                   z_std=np.concatenate([self.z_std, sd]))
 
     def to_dict(self) -> dict:
         return {k: np.asarray(getattr(self, k), np.float64).tolist() for k in

@@ -25,9 +25,9 @@ import torch
 from torch import nn
 
 from ..errors import ConfigError
-from .features import (CONTACT_MARGIN, FRAMES, UP, Normalisation, contact_frame, frame_rotation,
-                       press_depth, relative_frames, relative_frames_grad, surface_contact_frame,
-                       surface_inputs)
+from .features import (CONTACT_MARGIN, FRAMES, UP, Normalisation, contact_frame, field_direction,
+                       frame_rotation, press_depth, relative_frames, relative_frames_grad,
+                       surface_contact_frame, surface_inputs)
 from .nullspace import PROJECTIONS
 
 FRAME = 1  # subspace handle kind with 12 dofs (point handles: 3); see subspace/base.py
@@ -45,9 +45,23 @@ class FieldConfig:
     # beside z: our addition, not the paper's; constant over a frame, so the run time folds
     # it into the first layer's bias and it costs nothing per point
     depth_input: bool = False
+    # the contact direction in the field's frame (features.field_direction: from the collider
+    # origin to the contact-weighted centroid of x_s's surface nodes, one unit 3-vector per
+    # collider and frame) as 3 more inputs after the depth: ours, like the depth; it tells a
+    # field in the collider or world axes which way the pressed surface faces (constant in
+    # the "contact" frame, whose e3 it is). Folded into the bias like the depth.
+    direction_input: bool = False
+
+    @property
+    def n_point_inputs(self) -> int:
+        """Inputs of the first layer's point part: [z (3) ; depth (1) ; direction (3)]."""
+        return 3 + int(self.depth_input) + 3 * int(self.direction_input)
 
     def __post_init__(self) -> None:
         self.widths = tuple(int(w) for w in self.widths)
+        if self.direction_input and not self.depth_input:
+            raise ConfigError("FieldConfig.direction_input needs depth_input (the direction "
+                              "follows the depth among the inputs)")
         if self.activation != "tanh":
             raise ConfigError(f"FieldConfig.activation: expected 'tanh', found {self.activation!r}")
         if not self.widths or min(self.widths) < 1 or self.n_handles < 1:
@@ -63,7 +77,7 @@ class ContactField(nn.Module):
         super().__init__()
         self.config = config
         H, w0 = config.n_handles, config.widths[0]
-        self.z_layer = nn.Linear(3 + int(config.depth_input), w0)  # [z ; depth]
+        self.z_layer = nn.Linear(config.n_point_inputs, w0)  # [z ; depth ; direction]
         # handle blocks A_h (H, 12, w0): a point's first-layer handle input is
         # sum_h w_h(X) f_h A_h; one handle at a time carries the weight when sparse
         fan = 12.0 if config.sparse else 12.0 * H
@@ -72,7 +86,7 @@ class ContactField(nn.Module):
         self.hidden = nn.ModuleList(
             nn.Linear(a, b) for a, b in zip(config.widths[:-1], config.widths[1:]))
         self.out = nn.Linear(config.widths[-1], 3)
-        nz = 3 + int(config.depth_input)
+        nz = config.n_point_inputs
         norm = norm or Normalisation(np.zeros(nz), np.ones(nz), np.zeros((H, 12)),
                                      np.ones((H, 12)), np.ones(3))
         self.set_normalisation(norm)
@@ -82,10 +96,11 @@ class ContactField(nn.Module):
         if norm.rel_mean.shape != (H, 12):
             raise ConfigError(f"normalisation for {norm.rel_mean.shape[0]} handles, "
                               f"network has {H}")
-        nz = 3 + int(self.config.depth_input)
+        nz = self.config.n_point_inputs
         if np.asarray(norm.z_mean).shape != (nz,) or np.asarray(norm.z_std).shape != (nz,):
             raise ConfigError(f"normalisation for {np.asarray(norm.z_mean).shape} point inputs, "
-                              f"network takes {nz} (depth_input={self.config.depth_input})")
+                              f"network takes {nz} (depth_input={self.config.depth_input}, "
+                              f"direction_input={self.config.direction_input})")
         for k in ("z_mean", "z_std", "rel_mean", "rel_std", "r_std"):
             t = torch.as_tensor(np.asarray(getattr(norm, k)), dtype=torch.float32)
             if hasattr(self, k):
@@ -245,9 +260,11 @@ class FieldRuntime:
         g = {k: v.detach().cpu().double().numpy() for k, v in model.state_dict().items()}
         Wz, b1 = g["z_layer.weight"], g["z_layer.bias"]
         # fold the input / output normalisation into the first and last layers
-        Wzn = (Wz / nrm.z_std).T  # (3 | 4, w0) acts on raw [z ; depth]
+        Wzn = (Wz / nrm.z_std).T  # (3 | 4 | 7, w0) acts on raw [z ; depth ; direction]
         self._Wz = Wzn[:3].astype(dtype)  # (3, w0) acts on raw z
         self._wd = Wzn[3].astype(dtype) if self.config.depth_input else None  # on the depth
+        self._we = Wzn[4:7] if self.config.direction_input else None  # (3, w0) on the direction
+        self.direction = None  # the direction of the last ``prepare`` (field frame)
         self._b1 = (b1 - (Wz / nrm.z_std) @ nrm.z_mean).astype(dtype)
         self._b1f = self._b1  # this frame's bias (+ the depth's part: ``prepare``)
         self.depth = None  # the depth of the last ``prepare`` [m]
@@ -276,6 +293,11 @@ class FieldRuntime:
     def depth_input(self) -> bool:
         """Whether ``prepare`` needs the press depth (``field_depth``)."""
         return bool(self.config.depth_input)
+
+    @property
+    def direction_input(self) -> bool:
+        """Whether ``prepare`` needs the contact direction (``surface_inputs``)."""
+        return bool(self.config.direction_input)
 
     @property
     def needs_surface(self) -> bool:
@@ -307,27 +329,45 @@ class FieldRuntime:
         return surface_contact_frame(collider, R, t, surface, self.frame_up, self.frame_margin)
 
     def surface_inputs(self, R: np.ndarray, t, surface=None, collider=None):
-        """(R_f, depth): ``field_rotation`` and ``field_depth`` together; a "contact" frame
-        field with the depth input gets both from one SDF evaluation of ``surface``
-        (features.surface_inputs)."""
+        """(R_f, depth, direction): ``field_rotation``, ``field_depth`` and, for a field with
+        the direction input, the contact direction in the field's frame
+        (features.field_direction; else None). A "contact" frame field with the depth input
+        gets the frame and the depth from one SDF evaluation of ``surface``
+        (features.surface_inputs), a direction field its depth and direction."""
+        if self.direction_input:
+            if collider is None:
+                raise ValueError("a field with the direction input needs its collider")
+            depth, e = field_direction(collider, R, t, surface)
+            Rf = self.field_rotation(R, t, surface, collider)
+            return Rf, depth, e @ np.asarray(Rf, np.float64)
         if (self.frame == "contact" and self.depth_input and surface is not None
                 and collider is not None):
-            return surface_inputs(collider, R, t, surface, self.frame_up, self.frame_margin)
+            return (*surface_inputs(collider, R, t, surface, self.frame_up, self.frame_margin),
+                    None)
         return (self.field_rotation(R, t, surface, collider),
-                self.field_depth(R, t, surface, collider))
+                self.field_depth(R, t, surface, collider), None)
 
     # ---- per frame ---------------------------------------------------------------------
-    def prepare(self, F: np.ndarray, R: np.ndarray, t: np.ndarray, depth=None) -> None:
+    def prepare(self, F: np.ndarray, R: np.ndarray, t: np.ndarray, depth=None,
+                direction=None) -> None:
         """Per-frame handle projections P_h = A_h f_h (H, w0); f_h normalised T_c^-1 F_h;
-        depth [m] (``field_depth``): required by a field with the depth input, folded into
-        this frame's first-layer bias."""
+        depth [m] and direction (3,) in the field's frame (``surface_inputs``): required by a
+        field with those inputs, folded into this frame's first-layer bias."""
         R = np.asarray(R, np.float64)
         t = np.asarray(t, np.float64)
         if self.depth_input:
             if depth is None or not math.isfinite(float(depth)):
                 raise ValueError(f"this field takes the press depth as input; prepare got {depth!r}")
             self.depth = float(depth)
-            self._b1f = (self._b1 + self.depth * self._wd).astype(self.dtype)
+            b = self._b1 + self.depth * self._wd
+            if self.direction_input:
+                e = None if direction is None else np.asarray(direction, np.float64)
+                if e is None or e.shape != (3,) or not np.isfinite(e).all():
+                    raise ValueError("this field takes the contact direction as input; prepare "
+                                     f"got {direction!r}")
+                self.direction = e
+                b = b + e @ self._we
+            self._b1f = b.astype(self.dtype)
         fn = (relative_frames(F, R, t) - self._rel_mean) / self._rel_std
         P = np.einsum("hf,hfw->hw", fn, self._A)
         if not self.config.sparse:  # dense ablation: the same sum for every point
@@ -466,7 +506,7 @@ class FieldRuntime:
                      t: np.ndarray, surface=None, collider=None) -> np.ndarray:
         """(k,3) world displacement u = R_f r(R_f^T (x_s - t)) for world points x_s (k,3)
         (R_f: the field's frame, ``field_rotation(R, t, surface, collider)``)."""
-        R, depth = self.surface_inputs(R, t, surface, collider)
-        self.prepare(F, R, t, depth)
+        R, depth, direction = self.surface_inputs(R, t, surface, collider)
+        self.prepare(F, R, t, depth, direction)
         r, _ = self.evaluate((x_s - t) @ R, W)
         return r @ np.asarray(R).T

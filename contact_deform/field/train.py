@@ -21,7 +21,8 @@ from ..errors import DataError
 from .data import NO_CONTACT
 from ..geometry import Pose
 from .features import (CONTACT_CUTOFF, CONTACT_MARGIN, FRAMES, UP, Normalisation,
-                       contact_direction, contact_frame, frame_rotation, relative_frames)
+                       contact_direction, contact_direction_or_nearest, contact_frame,
+                       frame_rotation, relative_frames)
 from .model import ContactField, FieldConfig
 from .nullspace import PROJECTED
 
@@ -142,6 +143,9 @@ class FieldData:
     frame_meta: dict = field(default_factory=dict)  # frame, frame_up, frame_margin: checkpoint meta
     frames: np.ndarray | None = None  # (S, 3, 3) each sample's field-frame rotation (r = d R)
     depth: np.ndarray | None = None  # (S,) press depth (features.press_depth; nan: no collider)
+    # (S, 3) contact direction in each sample's field frame (features.field_direction; nan:
+    # no collider)
+    direction: np.ndarray | None = None
 
 
 def with_depth_input(data: FieldData) -> FieldData:
@@ -155,13 +159,32 @@ def with_depth_input(data: FieldData) -> FieldData:
     return data
 
 
+def with_direction_input(data: FieldData) -> FieldData:
+    """``data`` (already ``with_depth_input``) with each point's inputs extended by its
+    sample's contact direction in the field's frame, [z ; depth ; direction] (P, 7): the
+    input of a field with FieldConfig.direction_input."""
+    if data.direction is None or not np.isfinite(data.direction).all():
+        raise DataError("the direction input needs the collider (build_data collider=)")
+    for p in (data.nodes, data.edges_a, data.edges_b):
+        if p.z.shape[1] == 3:
+            raise DataError("the direction input follows the depth: with_depth_input first")
+        if p.z.shape[1] == 4:
+            p.z = np.hstack([p.z, data.direction[p.sid]])
+    return data
+
+
 def fit_normalisation(data: FieldData, mask_s: np.ndarray, kinds=None) -> Normalisation:
     """Normalisation.fit on the samples ``mask_s`` (S,) bool; with the depth's statistics
-    appended where the points carry it (``with_depth_input``)."""
+    appended where the points carry it (``with_depth_input``), and the direction's after it
+    (``with_direction_input``)."""
     m = mask_s[data.nodes.sid]
     z = data.nodes.z[m]
     norm = Normalisation.fit(z[:, :3], data.rel[mask_s], data.nodes.r[m], kinds)
-    return norm.with_depth(z[:, 3]) if z.shape[1] == 4 else norm
+    if z.shape[1] >= 4:
+        norm = norm.with_depth(z[:, 3])
+    if z.shape[1] == 7:
+        norm = norm.with_direction(z[:, 4:7])
+    return norm
 
 
 def energy_radius(dist: np.ndarray, energy: np.ndarray, share: float) -> float:
@@ -191,7 +214,7 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
     rng = np.random.default_rng(cfg.seed)
     edges = surface_edges(mesh.faces)
     n = mesh.n_nodes
-    rels, groups, cfgs, locs, rots, depths = [], [], [], [], [], []
+    rels, groups, cfgs, locs, rots, depths, dirs = [], [], [], [], [], [], []
     nd, ea, eb = [], [], []
     reach_z, rmax, msq = [], 0.0, []
     for s, smp in enumerate(samples):
@@ -214,6 +237,9 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
             Rf = contact_frame(e3, UP)
         else:
             Rf = frame_rotation(R, frame)
+        # the direction input (features.field_direction), in the field's frame
+        dirs.append(contact_direction_or_nearest(xs[sn], phi_s, t) @ Rf
+                    if phi_s is not None else np.full(3, np.nan))
         if Rf is not R:  # targets r = R^T d -> Rf^T d
             r = (r @ R.T) @ Rf
             R = Rf
@@ -257,7 +283,8 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
                      float(max(reach_z) if reach_z else 0.0), rmax, len(rels), sw / sw.mean(),
                      frame_meta={"frame": frame} if frame != "contact" else
                      {"frame": frame, "frame_up": list(UP), "frame_margin": CONTACT_MARGIN},
-                     frames=np.stack(rots), depth=np.asarray(depths))
+                     frames=np.stack(rots), depth=np.asarray(depths),
+                     direction=np.asarray(dirs, np.float64).reshape(-1, 3))
 
 
 def split_groups(groups: np.ndarray, fraction: float, seed: int) -> np.ndarray:
@@ -478,6 +505,8 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
                       frame, collider)
     if field_config.depth_input:
         with_depth_input(data)
+    if field_config.direction_input:
+        with_direction_input(data)
     val_s = split_groups(data.groups, cfg.val_fraction, cfg.seed)
     tr_s = ~val_s
     norm = fit_normalisation(data, tr_s, subspace.kinds if cfg.shared_handles else None)
