@@ -531,6 +531,37 @@ def test_shared_means_pool_every_handle_of_one_kind():
                                                  rng.normal(size=(20, 3))).rel_mean, rel.mean(0))
 
 
+def _folded_matches_network(m, rt, sub, q, R, t, z, rel, extra, prepare_args):
+    """The runtime prepared with ``prepare_args`` (after F, R, t) equals the network on
+    [z ; extra] (``extra`` (k,) the per-frame inputs, tiled over the points), and its dr/dz
+    matches central differences; returns r."""
+    zd = np.hstack([z, np.tile(np.asarray(extra, float), (len(z), 1))])
+    with torch.no_grad():
+        ref = m.double()(torch.tensor(zd), torch.tensor(rel),
+                         torch.tensor(sub.weights.toarray())).numpy()
+        m.float()
+    rt.prepare(sub.frames(q), R, t, *prepare_args)
+    r, drdz = rt.evaluate(z, sub.weights, grad=True)
+    np.testing.assert_allclose(r, ref, atol=1e-6 * np.abs(ref).max(), rtol=0)
+    eps = 1e-6
+    fd = np.stack([(rt.evaluate(z + eps * e, sub.weights)[0] - rt.evaluate(z - eps * e, sub.weights)[0])
+                   / (2 * eps) for e in np.eye(3)], axis=-1)
+    np.testing.assert_allclose(drdz, fd, atol=1e-7 * np.abs(fd).max() + 1e-9)
+    return r
+
+
+def _dq_matches_differences(rt, sub, q, R, t, prepare_args):
+    """jacobian_q of the runtime prepared with ``prepare_args`` (held) matches central
+    differences of r over q."""
+    def f(qq):
+        rt.prepare(sub.frames(qq), R, t, *prepare_args)
+        return rt.evaluate((sub.deform(qq) - t) @ R, sub.weights)[0]
+    eps = 1e-6
+    Jfd = np.stack([(f(q + eps * e) - f(q - eps * e)) / (2 * eps) for e in np.eye(sub.n_dof)], -1)
+    f(q)
+    np.testing.assert_allclose(rt.jacobian_q(sub.basis, sub), Jfd, atol=1e-7 * np.abs(Jfd).max())
+
+
 def _depth_field(H, seed=0):
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
@@ -561,30 +592,10 @@ def test_depth_input_field_folds_the_depth_into_the_bias_and_keeps_its_gradients
     rel = relative_frames(sub.frames(q), R, t)
     rt = FieldRuntime(m, dtype=np.float64)
     assert rt.depth_input and rt.needs_surface
-    outs = []
-    for depth in (0.004, 0.012):
-        zd = np.hstack([z, np.full((len(z), 1), depth)])
-        with torch.no_grad():
-            ref = m.double()(torch.tensor(zd), torch.tensor(rel),
-                             torch.tensor(sub.weights.toarray())).numpy()
-            m.float()
-        rt.prepare(sub.frames(q), R, t, depth)
-        r, drdz = rt.evaluate(z, sub.weights, grad=True)
-        np.testing.assert_allclose(r, ref, atol=1e-6 * np.abs(ref).max(), rtol=0)
-        eps = 1e-6
-        fd = np.stack([(rt.evaluate(z + eps * e, sub.weights)[0] - rt.evaluate(z - eps * e, sub.weights)[0])
-                       / (2 * eps) for e in np.eye(3)], axis=-1)
-        np.testing.assert_allclose(drdz, fd, atol=1e-7 * np.abs(fd).max() + 1e-9)
-        outs.append(r)
+    outs = [_folded_matches_network(m, rt, sub, q, R, t, z, rel, [depth], (depth,))
+            for depth in (0.004, 0.012)]
     assert np.abs(outs[0] - outs[1]).max() > 1e-3 * np.abs(outs[0]).max()  # the depth matters
-    # dr/dq with the depth held
-    def f(qq):
-        rt.prepare(sub.frames(qq), R, t, 0.012)
-        return rt.evaluate((sub.deform(qq) - t) @ R, sub.weights)[0]
-    eps = 1e-6
-    Jfd = np.stack([(f(q + eps * e) - f(q - eps * e)) / (2 * eps) for e in np.eye(sub.n_dof)], -1)
-    f(q)
-    np.testing.assert_allclose(rt.jacobian_q(sub.basis, sub), Jfd, atol=1e-7 * np.abs(Jfd).max())
+    _dq_matches_differences(rt, sub, q, R, t, (0.012,))  # dr/dq with the depth held
     with pytest.raises(ValueError, match="depth"):
         rt.prepare(sub.frames(q), R, t)
     # checkpoint round trip
@@ -686,31 +697,11 @@ def test_direction_input_field_folds_the_direction_into_the_bias_and_keeps_its_g
     rel = relative_frames(sub.frames(q), R, t)
     rt = FieldRuntime(m, dtype=np.float64)
     assert rt.direction_input and rt.depth_input and rt.needs_surface
-    outs = []
-    for e in (np.array([0.0, 0.0, -1.0]), np.array([0.6, 0.0, -0.8])):
-        zd = np.hstack([z, np.full((len(z), 1), 0.008), np.tile(e, (len(z), 1))])
-        with torch.no_grad():
-            ref = m.double()(torch.tensor(zd), torch.tensor(rel),
-                             torch.tensor(sub.weights.toarray())).numpy()
-            m.float()
-        rt.prepare(sub.frames(q), R, t, 0.008, e)
-        r, drdz = rt.evaluate(z, sub.weights, grad=True)
-        np.testing.assert_allclose(r, ref, atol=1e-6 * np.abs(ref).max(), rtol=0)
-        eps = 1e-6
-        fd = np.stack([(rt.evaluate(z + eps * u, sub.weights)[0] - rt.evaluate(z - eps * u, sub.weights)[0])
-                       / (2 * eps) for u in np.eye(3)], axis=-1)
-        np.testing.assert_allclose(drdz, fd, atol=1e-7 * np.abs(fd).max() + 1e-9)
-        outs.append(r)
+    outs = [_folded_matches_network(m, rt, sub, q, R, t, z, rel, [0.008, *e], (0.008, e))
+            for e in (np.array([0.0, 0.0, -1.0]), np.array([0.6, 0.0, -0.8]))]
     assert np.abs(outs[0] - outs[1]).max() > 1e-3 * np.abs(outs[0]).max()  # the direction matters
     e = np.array([0.6, 0.0, -0.8])
-
-    def f(qq):
-        rt.prepare(sub.frames(qq), R, t, 0.008, e)
-        return rt.evaluate((sub.deform(qq) - t) @ R, sub.weights)[0]
-    eps = 1e-6
-    Jfd = np.stack([(f(q + eps * u) - f(q - eps * u)) / (2 * eps) for u in np.eye(sub.n_dof)], -1)
-    f(q)
-    np.testing.assert_allclose(rt.jacobian_q(sub.basis, sub), Jfd, atol=1e-7 * np.abs(Jfd).max())
+    _dq_matches_differences(rt, sub, q, R, t, (0.008, e))  # both held
     with pytest.raises(ValueError, match="direction"):
         rt.prepare(sub.frames(q), R, t, 0.008)
     path = save_checkpoint(tmp_path / "e.pt", m, m.config, m.normalisation(), _meta())
