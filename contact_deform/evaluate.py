@@ -27,13 +27,14 @@ import scipy.sparse as sp
 
 from . import render
 from .config import from_dict, read_yaml
-from .errors import DataError
-from .field.data import NO_CONTACT
+from .errors import ConfigError, DataError
+from .field.data import NO_CONTACT, SampleSet
 from .field.nullspace import PROJECTED, NullSpaceOutput
 from .geometry import Pose
 from .paths import shown
 from .heldout import (HELDOUT_MODES, HELDOUT_TEXT, heldout_gaps, heldout_plan,  # noqa: F401
-                      heldout_settings, make_heldout, plan_tasks)  # (re-exported)
+                      heldout_press_step, heldout_settings, make_heldout, plan_tasks,
+                      press_text)  # (re-exported)
 
 METHODS = ("contact_centric", "object_space", "dense", "subspace_only", "sdf_projection",
            "full_fem")
@@ -50,6 +51,13 @@ class EvalSettings:
     heldout_rotations: int = 2
     heldout_depths: int = 2
     heldout_mode: str = "continue"  # one of HELDOUT_MODES (heldout_settings)
+    # the held-out ground truth: each depth reached by a quasi-static press from first touch
+    # in steps of at most this [m] (the generator's --press-step), the equilibrium a collider
+    # moving into the object reaches; None: each depth in one load step from rest, which
+    # can land on equilibria no press reaches (measured on the jelly: 6 of 48 targets move
+    # by more than 5%, contact force 10.7 N -> 55.6 N on one; 2 mm steps change 1 of them
+    # against 4 mm)
+    heldout_press_step: float | None = 0.004
     seed_offset: int = 1000  # spread mode: held-out plan seed = training seed + this
     epochs: int = 60  # baselines and sweeps trained here (quick settings)
     patience: int = 15
@@ -62,6 +70,11 @@ class EvalSettings:
     jobs: int = 1
     seed: int = 0
     progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.heldout_press_step is not None and not float(self.heldout_press_step) > 0:
+            raise ConfigError(f"EvalSettings.heldout_press_step: expected a depth > 0 [m] or "
+                              f"None (one load step), found {self.heldout_press_step!r}")
 
     @classmethod
     def quick_settings(cls, **over) -> "EvalSettings":
@@ -553,6 +566,7 @@ def evaluate(inp: Inputs, out: str | Path, es: EvalSettings, log=print) -> dict:
         "scene": scene.name, "variant": scene.variant, "scene_digest": scene.digest(),
         "collider": inp.collider, "model": shown(inp.model), "train_data": shown(inp.train_dir),
         "heldout_data": shown(inp.heldout_dir), "heldout_mode": es.heldout_mode,
+        "heldout_press_step": heldout_press_step(SampleSet(inp.heldout_dir).meta),
         "train_configurations": len({int(s["config_index"]) for s in inp.train}),
         "train_samples": len(inp.train), "test_samples": len(inp.heldout),
         "test_configurations": len({int(s["config_index"]) for s in inp.heldout}),
@@ -586,6 +600,7 @@ def report_markdown(rep: dict) -> str:
          f"- held-out data: `{rep['heldout_data']}` ({rep['test_samples']} samples, "
          f"{rep['test_configurations']} configurations never used in training; mode "
          f"`{rep['heldout_mode']}`: {HELDOUT_TEXT[rep['heldout_mode']]})",
+         f"- held-out ground truth: {press_text(rep.get('heldout_press_step'))}",
          f"- distance to the training set: `{json.dumps(rep.get('heldout_gaps'))}`", "",
          "| method | rel. error mean | rel. error p95 | max error [mm] | penetration [mm] "
          "| ms / eval | source |",

@@ -13,6 +13,11 @@ the training data (datagen.py), off the training set in one of three ways (``hel
   from a random start, fresh uniform rotations spread on SO(3), another depth-noise draw:
   typical states between the training extremes.
 
+Whatever the mode, each held-out depth is solved as a quasi-static press from first touch
+in steps of at most ``es.heldout_press_step`` (the generator's ``press_step``; None: one
+load step from rest, as the training data usually is): the ground truth is the
+equilibrium that a collider moving into the object reaches.
+
 ``es`` below is an ``evaluate.EvalSettings`` (its heldout_* fields, jobs, progress,
 seed_offset are used).
 """
@@ -53,7 +58,8 @@ def heldout_settings(train_plan: dict, es) -> datagen.GenerateSettings:
     base = from_dict(datagen.GenerateSettings, dict(train_plan["request"]["settings"]),
                      "plan.json:request.settings")
     counts = dict(configurations=es.heldout_configurations, locations=es.heldout_locations,
-                  rotations=es.heldout_rotations, depths=es.heldout_depths, jobs=es.jobs)
+                  rotations=es.heldout_rotations, depths=es.heldout_depths, jobs=es.jobs,
+                  press_step=es.heldout_press_step)
     if es.heldout_mode == "continue":
         return dataclasses.replace(
             base, **counts,
@@ -70,6 +76,31 @@ def heldout_settings(train_plan: dict, es) -> datagen.GenerateSettings:
                           f"found {es.heldout_mode!r}")
     return dataclasses.replace(base, **counts, seed=int(base.seed) + es.seed_offset,
                                max_depth=float(train_plan["max_depth"]))
+
+
+def heldout_press_step(meta: dict) -> float | None:
+    """The press step [m] a sample set's depths were solved with (its meta.json's
+    sampling.press_step; None: one load step per depth)."""
+    v = (meta.get("sampling") or {}).get("press_step")
+    return None if v is None else float(v)
+
+
+def press_text(step: float | None) -> str:
+    """How the held-out targets were solved, for the report."""
+    if step is None:
+        return "each depth solved in one load step from rest"
+    return (f"each depth reached by a quasi-static press from first touch in steps of at "
+            f"most {step * 1e3:g} mm")
+
+
+def check_press_step(held_dir: Path, meta: dict, es) -> None:
+    """Refuse a stored held-out set solved another way than ``es`` asks (DataError)."""
+    have, want = heldout_press_step(meta), es.heldout_press_step
+    if (have is None) != (want is None) or (have is not None and abs(have - want) > 1e-12):
+        fix = "0" if have is None else f"{have:g}"
+        raise DataError(f"{held_dir}: held-out set solved with {press_text(have)}; the "
+                        f"report asks for {press_text(want)}: pass --heldout-press-step {fix} "
+                        f"to score it, or another --heldout directory")
 
 
 def _spread(row, n_cand: int, n: int, start: int) -> np.ndarray:
@@ -148,6 +179,8 @@ def make_heldout(scene, collider_name: str, train_dir: Path, out: Path, es,
                         f"{train_plan['request']['scene_digest']}, scene has {scene.digest()}")
     settings = heldout_settings(train_plan, es)
     out = Path(out)
+    if (out / "meta.json").is_file():
+        check_press_step(out, json.loads((out / "meta.json").read_text()), es)
     if es.heldout_mode == "spread" and not (out / "plan.json").is_file():
         out.mkdir(parents=True, exist_ok=True)
         datagen._write_json(out / "plan.json",  # noqa: SLF001 - generate() resumes from it

@@ -118,6 +118,41 @@ def test_heldout_plans_are_off_the_training_set(pipeline, mode):
     assert gaps["min_location_geodesic_m"] > 0 and gaps["min_rotation_angle_rad"] > 1e-3
 
 
+def test_heldout_ground_truth_is_a_press_and_a_mismatch_is_refused(pipeline, capsys):
+    """The held-out depths are pressed from first touch in steps of at most 4 mm by default
+    (the report says so); a stored set solved another way is refused, naming the fix, and
+    the report directory is left as it was."""
+    from contact_deform.errors import ConfigError, DataError
+    from contact_deform.heldout import check_press_step
+
+    data, model, out = pipeline
+    held = SampleSet(out / "heldout")
+    assert ev.EvalSettings().heldout_press_step == 0.004
+    assert held.meta["sampling"]["press_step"] == 0.004
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["heldout_press_step"] == 0.004
+    assert "steps of at most 4 mm" in (out / "report.md").read_text()
+    tp = json.loads((data / "plan.json").read_text())
+    for mode in ev.HELDOUT_MODES:  # every mode carries the setting, None included
+        for step in (0.002, None):
+            es = ev.EvalSettings.quick_settings(heldout_mode=mode, heldout_press_step=step)
+            assert ev.heldout_settings(tp, es).press_step == step
+    with pytest.raises(ConfigError, match="heldout_press_step"):
+        ev.EvalSettings(heldout_press_step=-0.001)
+    with pytest.raises(DataError, match="--heldout-press-step 0.004"):
+        check_press_step(out / "heldout", held.meta,
+                         ev.EvalSettings.quick_settings(heldout_press_step=None))
+    check_press_step(out / "heldout", held.meta, ev.EvalSettings.quick_settings())  # alike
+    before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
+    assert cli_eval.main(["--scene", SCENE, "--model", str(model), "--out", str(out),
+                          "--heldout", str(out / "heldout"), "--quick",
+                          "--heldout-press-step", "0", "--no-progress"]) == 2
+    assert "--heldout-press-step 0.004" in capsys.readouterr().err
+    assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
+    assert cli_eval.main(["--scene", SCENE, "--model", str(model), "--out", str(out),
+                          "--heldout-press-step", "-1", "--no-progress"]) == 2
+
+
 def test_score_matches_hand_computation(pipeline):
     _, _, out = pipeline
     scene = build_scene(SCENE, VARIANT)

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import ContactDeformError, DataError, SceneError
+from ..errors import ConfigError, ContactDeformError, DataError, SceneError
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -47,6 +47,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--heldout-locations", type=int)
     p.add_argument("--heldout-rotations", type=int)
     p.add_argument("--heldout-depths", type=int)
+    p.add_argument("--heldout-press-step", type=float, metavar="M",
+                   help="held-out ground truth: each depth pressed from first touch in steps "
+                        "of at most M metres (default 0.004); 0: one load step per depth")
     p.add_argument("--epochs", type=int, help="epochs of everything trained here")
     p.add_argument("--widths", type=int, nargs="*", help="extra contact-centric widths to train")
     p.add_argument("--render", type=int, help="held-out samples to render")
@@ -66,13 +69,18 @@ def _settings(a):
         "epochs": a.epochs, "render_samples": a.render, "jobs": a.jobs, "seed": a.seed,
         "widths": tuple(a.widths) if a.widths is not None else None}.items() if v is not None}
     over["progress"] = not a.no_progress
+    if a.heldout_press_step is not None:
+        if a.heldout_press_step < 0 or not np.isfinite(a.heldout_press_step):
+            raise ConfigError(f"--heldout-press-step: expected a depth >= 0 [m], found "
+                              f"{a.heldout_press_step}")
+        over["heldout_press_step"] = a.heldout_press_step or None
     return EvalSettings.quick_settings(**over) if a.quick else EvalSettings(**over)
 
 
 def build_inputs(a, es, log=print):
     """Scene, model, training subset and held-out samples from the arguments."""
     from ..evaluate import Inputs, model_recipe
-    from ..heldout import heldout_gaps, make_heldout, seen_configurations
+    from ..heldout import check_press_step, heldout_gaps, make_heldout, seen_configurations
     from ..field.checkpoint import read_checkpoint
     from ..field.data import SampleSet
     from ..paths import models_dir
@@ -102,7 +110,8 @@ def build_inputs(a, es, log=print):
     train, info = select_samples(train_set, n_cfg)
     held_dir = Path(a.heldout) if a.heldout else Path(a.out) / "heldout"
     if a.heldout and (held_dir / "meta.json").is_file() and len(SampleSet(held_dir)):
-        held = SampleSet(held_dir)  # given with samples: used as it is
+        held = SampleSet(held_dir)  # given with samples: used as it is, if solved alike
+        check_press_step(held_dir, held.meta, es)
     else:
         held = make_heldout(scene, collider, Path(data), held_dir, es, log)
     heldout = [s for s in held if bool(s["converged"])]
