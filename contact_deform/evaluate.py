@@ -448,12 +448,15 @@ def _gt(sub):
 
 def fem_inprocess(inp: Inputs, k: int) -> dict | None:
     """The null-space FEM timed here: k held-out samples solved again from a cold start
-    (no warm start along the depths) with the generator's solver settings, and how far
-    the re-solve lands from the stored target (max |d - R r| / max |R r|)."""
+    (no warm start along the depths; from the configuration's stored free relaxation, as
+    the generator starts every task) with the generator's solver settings, pressed from
+    first touch in the held-out set's load steps if it was pressed (``heldout_press_step``;
+    its plan gives the press direction), and how far the re-solve lands from the stored
+    target (max |d - R r| / max |R r|)."""
     if k <= 0:
         return None
+    from .datagen import press_path
     from .fem.solver import NullSpaceSolver, SolverSettings
-    from .field.data import SampleSet
 
     scene = inp.scene
     meta = SampleSet(inp.heldout_dir).meta
@@ -461,19 +464,31 @@ def fem_inprocess(inp: Inputs, k: int) -> dict | None:
     solver = NullSpaceSolver(scene.mesh, scene.material, scene.subspace.basis,
                              scene.fixed_nodes, settings)
     col = scene.colliders[inp.collider]
-    ms, dev = [], []
+    step = heldout_press_step(meta)
+    plan_file = Path(inp.heldout_dir) / "plan.json"
+    normals = ({int(t["task"]): t["normal"] for t in json.loads(plan_file.read_text())["tasks"]}
+               if step is not None and plan_file.is_file() else {})
+    ms, dev, steps = [], [], []
     for s in inp.heldout[:k]:
         pose = Pose(s["R"], s["t"])
+        nrm = normals.get(int(s.get("task", -1)))
+        path = ([pose] if nrm is None else
+                press_path(pose.R, pose.t, nrm, float(s["depth"]), 0.0, step))
+        # the generator's warm start for a task's first depth: the free relaxation d_free
+        d0 = (np.asarray(s["r_free"], np.float64) @ pose.R.T
+              if "r_free" in s and np.any(s["r_free"]) else None)
         t0 = time.perf_counter()
-        res = solver.solve(scene.subspace.deform(s["q"]), col, pose)
+        res = solver.solve(scene.subspace.deform(s["q"]), col,
+                           path[0] if len(path) == 1 else path, d0)
         ms.append((time.perf_counter() - t0) * 1e3)
+        steps.append(len(path))
         r = np.asarray(s["r"], np.float64)
         if "r_free" in s:  # samples store the contact part; the solve gives both
             r = r + np.asarray(s["r_free"], np.float64)
         gt = r @ pose.R.T
         dev.append(float(np.abs(res.d - gt).max() / max(np.abs(gt).max(), 1e-300)))
     return {"ms_per_eval_cold": float(np.median(ms)), "samples": len(ms),
-            "max_relative_deviation_from_stored": float(max(dev))}
+            "load_steps": steps, "max_relative_deviation_from_stored": float(max(dev))}
 
 
 def _network_sizes(inp: Inputs, fcfg, cc: dict, es: EvalSettings, log) -> list[dict]:
@@ -617,6 +632,8 @@ def report_markdown(rep: dict) -> str:
           "nodes within their reach, as at run time), one thread, median; full_fem: the "
           "recorded null-space solve time (warm-started along the depths)"
           + (f", {fem['ms_per_eval_cold']:.0f} ms solved again here from a cold start"
+             + (f" (pressed from first touch, {max(fem['load_steps'])} load steps at most)"
+                if max(fem.get("load_steps") or [1]) > 1 else "")
              if fem else "") + ".", "",
           *_ceiling_markdown(rep.get("reach_ceiling")),
           "## Network sizes (contact-centric)", "",

@@ -2,6 +2,7 @@
 
 Also: the held-out plan is off the training set; the scores match hand computations for
 known displacements (u = 0 -> 1, u = u_gt -> 0, u = 2 u_gt -> 1)."""
+import dataclasses
 import json
 import math
 
@@ -151,6 +152,22 @@ def test_heldout_ground_truth_is_a_press_and_a_mismatch_is_refused(pipeline, cap
     assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
     assert cli_eval.main(["--scene", SCENE, "--model", str(model), "--out", str(out),
                           "--heldout-press-step", "-1", "--no-progress"]) == 2
+
+
+def test_cold_fem_resolve_presses_like_the_stored_targets(pipeline):
+    """The report's in-process FEM timing re-solves held-out samples from a cold start along
+    the held-out set's press (from first touch in <= 4 mm steps) and lands on the stored
+    targets; solved in one load step instead, it is told apart by its load_steps."""
+    data, model, out = pipeline
+    a = cli_eval.parse_args(["--scene", SCENE, "--model", str(model), "--out", str(out),
+                             "--heldout", str(out / "heldout"), "--quick", "--no-progress"])
+    es = cli_eval._settings(a)
+    inp = cli_eval.build_inputs(a, es, log=lambda *x: None)
+    deep = sorted(inp.heldout, key=lambda s: -float(s["depth"]))[:2]
+    fem = ev.fem_inprocess(dataclasses.replace(inp, heldout=deep), 2)
+    assert fem["load_steps"] == [int(np.ceil(float(s["depth"]) / 0.004 - 1e-9)) for s in deep]
+    assert min(fem["load_steps"]) >= 2
+    assert fem["max_relative_deviation_from_stored"] < 1e-3, fem
 
 
 def test_score_matches_hand_computation(pipeline):
