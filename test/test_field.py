@@ -531,6 +531,17 @@ def test_shared_means_pool_every_handle_of_one_kind():
                                                  rng.normal(size=(20, 3))).rel_mean, rel.mean(0))
 
 
+def _runtime_case(make_field, seed):
+    """A field from ``make_field(n_handles)`` on the toy subspace at a perturbed state (seeded):
+    (model, subspace, q, R, t, z collider frame, relative frames, float64 FieldRuntime)."""
+    _, sub = toy_subspace()
+    m = make_field(sub.n_handles)
+    q = sub.rest_state() + np.random.default_rng(seed).normal(size=sub.n_dof) * 0.02
+    R, t = pose()
+    z = (sub.deform(q) - t) @ R
+    return m, sub, q, R, t, z, relative_frames(sub.frames(q), R, t), FieldRuntime(m, dtype=np.float64)
+
+
 def _folded_matches_network(m, rt, sub, q, R, t, z, rel, extra, prepare_args):
     """The runtime prepared with ``prepare_args`` (after F, R, t) equals the network on
     [z ; extra] (``extra`` (k,) the per-frame inputs, tiled over the points), and its dr/dz
@@ -576,6 +587,21 @@ def _depth_field(H, seed=0):
     return m
 
 
+def _pressed_samples(mesh, sub, rng, rotate):
+    """Four synthetic samples (zero targets): perturbed states, a collider 20 to 29 mm above a
+    surface node, its rotation random (``rotate``) or the identity."""
+    samples = []
+    for k in range(4):
+        q = sub.rest_state() + rng.normal(size=sub.n_dof) * 0.002
+        xs = sub.deform(q)
+        node = int(mesh.surface_nodes[k * 7])
+        Rk = axis_angle_to_matrix(rng.normal(size=3) * 0.5) if rotate else np.eye(3)
+        t = xs[node] + np.array([0.0, 0.0, 0.02 + 0.003 * k])
+        samples.append(dict(q=q, R=Rk, t=t, r=np.zeros((mesh.n_nodes, 3), np.float32),
+                            depth=0.01, contact_node=node, config_index=k, index=k))
+    return samples
+
+
 def test_depth_input_field_folds_the_depth_into_the_bias_and_keeps_its_gradients(tmp_path):
     """FieldConfig.depth_input: the runtime with prepare(..., depth) equals the network on
     [z ; depth]; dr/dz and dr/dq match finite differences with the depth held; prepare
@@ -583,14 +609,7 @@ def test_depth_input_field_folds_the_depth_into_the_bias_and_keeps_its_gradients
     refused for a 4-input network."""
     from contact_deform.errors import ConfigError
 
-    mesh, sub = toy_subspace()
-    m = _depth_field(sub.n_handles)
-    rng = np.random.default_rng(5)
-    q = sub.rest_state() + rng.normal(size=sub.n_dof) * 0.02
-    R, t = pose()
-    z = (sub.deform(q) - t) @ R
-    rel = relative_frames(sub.frames(q), R, t)
-    rt = FieldRuntime(m, dtype=np.float64)
+    m, sub, q, R, t, z, rel, rt = _runtime_case(_depth_field, 5)
     assert rt.depth_input and rt.needs_surface
     outs = [_folded_matches_network(m, rt, sub, q, R, t, z, rel, [depth], (depth,))
             for depth in (0.004, 0.012)]
@@ -641,15 +660,7 @@ def test_training_points_carry_their_samples_depth():
 
     mesh, sub = toy_subspace(shape=(6, 3, 3))
     ball = Sphere(0.03)
-    rng = np.random.default_rng(6)
-    samples = []
-    for k in range(4):
-        q = sub.rest_state() + rng.normal(size=sub.n_dof) * 0.002
-        xs = sub.deform(q)
-        node = int(mesh.surface_nodes[k * 7])
-        t = xs[node] + np.array([0.0, 0.0, 0.02 + 0.003 * k])
-        samples.append(dict(q=q, R=np.eye(3), t=t, r=np.zeros((mesh.n_nodes, 3), np.float32),
-                            depth=0.01, contact_node=node, config_index=k, index=k))
+    samples = _pressed_samples(mesh, sub, np.random.default_rng(6), rotate=False)
     cfg = TrainConfig(progress=False)
     with pytest.raises(DataError, match="collider"):
         with_depth_input(build_data(samples, mesh, sub, cfg))
@@ -688,14 +699,7 @@ def test_direction_input_field_folds_the_direction_into_the_bias_and_keeps_its_g
     refused."""
     from contact_deform.errors import ConfigError
 
-    mesh, sub = toy_subspace()
-    m = _direction_field(sub.n_handles)
-    rng = np.random.default_rng(7)
-    q = sub.rest_state() + rng.normal(size=sub.n_dof) * 0.02
-    R, t = pose()
-    z = (sub.deform(q) - t) @ R
-    rel = relative_frames(sub.frames(q), R, t)
-    rt = FieldRuntime(m, dtype=np.float64)
+    m, sub, q, R, t, z, rel, rt = _runtime_case(_direction_field, 7)
     assert rt.direction_input and rt.depth_input and rt.needs_surface
     outs = [_folded_matches_network(m, rt, sub, q, R, t, z, rel, [0.008, *e], (0.008, e))
             for e in (np.array([0.0, 0.0, -1.0]), np.array([0.6, 0.0, -0.8]))]
@@ -744,16 +748,7 @@ def test_field_direction_points_to_the_pressed_surface_and_training_carries_it()
 
     mesh, sub = toy_subspace(shape=(6, 3, 3))
     ball = Sphere(0.03)
-    rng = np.random.default_rng(8)
-    samples = []
-    for k in range(4):
-        q = sub.rest_state() + rng.normal(size=sub.n_dof) * 0.002
-        xs = sub.deform(q)
-        node = int(mesh.surface_nodes[k * 7])
-        Rk = axis_angle_to_matrix(rng.normal(size=3) * 0.5)
-        t = xs[node] + np.array([0.0, 0.0, 0.02 + 0.003 * k])
-        samples.append(dict(q=q, R=Rk, t=t, r=np.zeros((mesh.n_nodes, 3), np.float32),
-                            depth=0.01, contact_node=node, config_index=k, index=k))
+    samples = _pressed_samples(mesh, sub, np.random.default_rng(8), rotate=True)
     cfg = TrainConfig(progress=False)
     data = build_data(samples, mesh, sub, cfg, "collider", ball)
     with pytest.raises(DataError, match="with_depth_input first"):
