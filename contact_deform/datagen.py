@@ -251,7 +251,7 @@ def _fresh_preconditioner(solver) -> None:
 
 def _free_relaxation(config_index: int, q: np.ndarray, xs: np.ndarray) -> np.ndarray:
     """(n, 3) null-space relaxation of x_s with no collider in reach (cached per configuration)."""
-    from .geometry import Pose
+    from .fem.refine import far_pose
 
     cache = _STATE["free"]
     scene = _STATE["scene"]
@@ -259,9 +259,7 @@ def _free_relaxation(config_index: int, q: np.ndarray, xs: np.ndarray) -> np.nda
         return np.zeros_like(xs)  # the rest state is in equilibrium (no force to relax)
     if config_index not in cache:
         collider, solver = _STATE["collider"], _STATE["solver"]
-        span = float(np.ptp(xs, axis=0).max())
-        far = Pose(np.eye(3), xs.mean(axis=0) + np.array([0.0, 0.0, 100.0 * span + 10.0]))
-        res = solver.solve(xs, collider, far)
+        res = solver.solve(xs, collider, far_pose(xs))
         if not (np.all(np.isfinite(res.d)) and res.converged):
             raise RuntimeError(f"no-contact relaxation of configuration {config_index} did not "
                                f"converge (residual {res.residual:.3g})")

@@ -67,6 +67,10 @@ class EvalSettings:
     configuration_counts: tuple[int, ...] = (1, 2, 4, 8)
     render_samples: int = 3
     fem_timing_samples: int = 2  # held-out samples solved again here, cold (not --quick)
+    # held-out samples solved again on the simulation mesh refined 1:8 (fem/refine.py), every
+    # method scored against that too: how far the ground truth itself is from convergence
+    refine_samples: int = 0
+    refine_levels: int = 1
     jobs: int = 1
     seed: int = 0
     progress: bool = True
@@ -75,6 +79,9 @@ class EvalSettings:
         if self.heldout_press_step is not None and not float(self.heldout_press_step) > 0:
             raise ConfigError(f"EvalSettings.heldout_press_step: expected a depth > 0 [m] or "
                               f"None (one load step), found {self.heldout_press_step!r}")
+        if int(self.refine_samples) < 0 or int(self.refine_levels) < 1:
+            raise ConfigError(f"EvalSettings: refine_samples must be >= 0 and refine_levels "
+                              f">= 1, found {self.refine_samples!r} and {self.refine_levels!r}")
 
     @classmethod
     def quick_settings(cls, **over) -> "EvalSettings":
@@ -455,8 +462,8 @@ def fem_inprocess(inp: Inputs, k: int) -> dict | None:
     target (max |d - R r| / max |R r|)."""
     if k <= 0:
         return None
-    from .datagen import press_path
     from .fem.solver import NullSpaceSolver, SolverSettings
+    from .heldout import cold_press, stored_displacement, task_normals
 
     scene = inp.scene
     meta = SampleSet(inp.heldout_dir).meta
@@ -465,30 +472,68 @@ def fem_inprocess(inp: Inputs, k: int) -> dict | None:
                              scene.fixed_nodes, settings)
     col = scene.colliders[inp.collider]
     step = heldout_press_step(meta)
-    plan_file = Path(inp.heldout_dir) / "plan.json"
-    normals = ({int(t["task"]): t["normal"] for t in json.loads(plan_file.read_text())["tasks"]}
-               if step is not None and plan_file.is_file() else {})
+    normals = task_normals(inp.heldout_dir, meta)
     ms, dev, steps = [], [], []
     for s in inp.heldout[:k]:
-        pose = Pose(s["R"], s["t"])
-        nrm = normals.get(int(s.get("task", -1)))
-        path = ([pose] if nrm is None else
-                press_path(pose.R, pose.t, nrm, float(s["depth"]), 0.0, step))
-        # the generator's warm start for a task's first depth: the free relaxation d_free
-        d0 = (np.asarray(s["r_free"], np.float64) @ pose.R.T
-              if "r_free" in s and np.any(s["r_free"]) else None)
+        path, d0 = cold_press(s, normals, step)
         t0 = time.perf_counter()
         res = solver.solve(scene.subspace.deform(s["q"]), col,
                            path[0] if len(path) == 1 else path, d0)
         ms.append((time.perf_counter() - t0) * 1e3)
         steps.append(len(path))
-        r = np.asarray(s["r"], np.float64)
-        if "r_free" in s:  # samples store the contact part; the solve gives both
-            r = r + np.asarray(s["r_free"], np.float64)
-        gt = r @ pose.R.T
+        gt = stored_displacement(s)
         dev.append(float(np.abs(res.d - gt).max() / max(np.abs(gt).max(), 1e-300)))
     return {"ms_per_eval_cold": float(np.median(ms)), "samples": len(ms),
             "load_steps": steps, "max_relative_deviation_from_stored": float(max(dev))}
+
+
+def refined_ground_truth(inp: Inputs, fns: dict, es: EvalSettings, log=print) -> dict | None:
+    """The ground truth's own discretisation error: es.refine_samples held-out samples
+    (evenly spread over the set) solved again cold, as their set was made
+    (``heldout.cold_press``), on the simulation mesh refined 1:8 es.refine_levels times
+    (``fem.refine.RefinedSolver``), the contact part read at the simulation nodes. Every
+    method is scored against it and against the stored target on the same samples, and
+    the stored target itself (the FEM on the simulation mesh) against it."""
+    k = int(es.refine_samples)
+    if k <= 0:
+        return None
+    from .fem.refine import RefinedSolver, relative_difference
+    from .fem.solver import SolverSettings
+    from .heldout import refined_contact, task_normals
+
+    scene = inp.scene
+    meta = SampleSet(inp.heldout_dir).meta
+    settings = from_dict(SolverSettings, dict(meta.get("solver", {})), "heldout meta.solver")
+    rs = RefinedSolver(scene.mesh, scene.material, scene.subspace.basis, scene.fixed_nodes,
+                       settings, es.refine_levels)
+    pr, col = rs.problem, scene.colliders[inp.collider]
+    step, normals = heldout_press_step(meta), task_normals(inp.heldout_dir, meta)
+    pick = np.unique(np.linspace(0, len(inp.heldout) - 1, min(k, len(inp.heldout))).round()
+                     ).astype(int)
+    log(f"evaluate: {len(pick)} held-out samples solved again on the mesh refined "
+        f"{es.refine_levels}x ({pr.mesh.n_nodes} nodes)")
+    free: dict = {}
+    err = {n: {"vs_stored": [], "vs_refined": []} for n in list(fns) + ["full_fem"]}
+    secs, conv, indices = [], [], []
+    for i in pick:
+        s = inp.heldout[int(i)]
+        R = np.asarray(s["R"], np.float64)
+        d_ref, res, _ = refined_contact(rs, scene, col, s, normals, step, free)
+        secs.append(res.seconds)
+        conv.append(bool(res.converged))
+        indices.append(int(s.get("index", i)))
+        gt = np.asarray(s["r"], np.float64) @ R.T  # the stored contact part (world)
+        err["full_fem"]["vs_stored"].append(0.0)
+        err["full_fem"]["vs_refined"].append(relative_difference(d_ref, gt))
+        for name, fn in fns.items():
+            _, u = fn(s)
+            err[name]["vs_stored"].append(relative_difference(gt, u))
+            err[name]["vs_refined"].append(relative_difference(d_ref, u))
+    return {"levels": int(es.refine_levels), "refined_nodes": int(pr.mesh.n_nodes),
+            "refined_tets": int(len(pr.mesh.tets)), "samples": indices, "converged": conv,
+            "seconds_per_solve": float(np.median(secs)),
+            "methods": {n: {key: float(np.mean(v)) for key, v in e.items()}
+                        for n, e in err.items()}}
 
 
 def _network_sizes(inp: Inputs, fcfg, cc: dict, es: EvalSettings, log) -> list[dict]:
@@ -561,6 +606,7 @@ def evaluate(inp: Inputs, out: str | Path, es: EvalSettings, log=print) -> dict:
         f"{ceiling['projected']['relative_error_mean']:.3f} (projected)"
         + (f", {ceiling['projected_stiffness']['relative_error_mean']:.3f} (projected, P_K)"
            if stiff else ""))
+    refined = refined_ground_truth(inp, fns, es, log)
     sizes = _network_sizes(inp, fcfg, methods["contact_centric"], es, log)
     evc = _error_vs_configurations(inp, fcfg, es, log)
 
@@ -586,7 +632,8 @@ def evaluate(inp: Inputs, out: str | Path, es: EvalSettings, log=print) -> dict:
         "train_samples": len(inp.train), "test_samples": len(inp.heldout),
         "test_configurations": len({int(s["config_index"]) for s in inp.heldout}),
         "n_nodes": int(scene.mesh.n_nodes), "n_handles": int(sub.n_handles),
-        "methods": methods, "reach_ceiling": ceiling, "network_sizes": sizes, "error_vs_configurations": evc,
+        "methods": methods, "reach_ceiling": ceiling, "refined_ground_truth": refined,
+        "network_sizes": sizes, "error_vs_configurations": evc,
         "trained_here": trained,
         "acceptance": {"contact_centric_mean_bound": bound,
                        "contact_centric_within_bound": cc <= bound,
@@ -636,6 +683,7 @@ def report_markdown(rep: dict) -> str:
                 if max(fem.get("load_steps") or [1]) > 1 else "")
              if fem else "") + ".", "",
           *_ceiling_markdown(rep.get("reach_ceiling")),
+          *_refined_markdown(rep.get("refined_ground_truth")),
           "## Network sizes (contact-centric)", "",
           "| widths | rel. error mean | ms / eval | source |", "|---|---|---|---|"]
     for s in rep["network_sizes"]:
@@ -685,6 +733,26 @@ def _ceiling_markdown(c: dict | None) -> list[str]:
                f"{c['projected_stiffness']['relative_error_mean']:.3f} "
                f"| {c['projected_stiffness']['relative_error_p95']:.3f} |"]
               if "projected_stiffness" in c else []), ""]
+
+
+def _refined_markdown(g: dict | None) -> list[str]:
+    if not g:
+        return []
+    n = len(g["samples"])
+    L = ["## The ground truth on a refined mesh", "",
+         f"{n} held-out sample{'s' if n != 1 else ''} (files {', '.join(map(str, g['samples']))})"
+         f" solved again on the simulation mesh refined 1:8 {g['levels']}x ({g['refined_nodes']}"
+         f" nodes, {g['seconds_per_solve']:.0f} s a solve; `contact-deform-fem --refine`), read "
+         "at the simulation nodes. full_fem is the stored ground truth, the FEM on the "
+         "simulation mesh: its error against the refined solution is the ground truth's own "
+         "discretisation error. Mean relative error over these samples:", "",
+         "| method | against the stored ground truth | against the refined solution |",
+         "|---|---|---|"]
+    for name, e in g["methods"].items():
+        L.append(f"| {name} | {e['vs_stored']:.3f} | {e['vs_refined']:.3f} |")
+    if not all(g["converged"]):
+        L.append(f"\n{g['converged'].count(False)} refined solve(s) did not converge.")
+    return L + [""]
 
 
 def finite_report(rep: dict) -> bool:

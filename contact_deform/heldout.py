@@ -85,6 +85,66 @@ def heldout_press_step(meta: dict) -> float | None:
     return None if v is None else float(v)
 
 
+def task_normals(sample_dir: Path, meta: dict) -> dict:
+    """{task: press direction} from a pressed sample set's plan.json (empty when its
+    depths were solved in one load step, or it has no plan)."""
+    plan_file = Path(sample_dir) / "plan.json"
+    if heldout_press_step(meta) is None or not plan_file.is_file():
+        return {}
+    return {int(t["task"]): t["normal"] for t in json.loads(plan_file.read_text())["tasks"]}
+
+
+def cold_press(sample: dict, normals: dict, step: float | None):
+    """(load path, warm start) that solve a stored sample again from a cold start as its
+    set was made: from the configuration's free relaxation (the generator's start for
+    every task: d0 = R r_free, None at rest) and, for a pressed set, from first touch in
+    load steps of at most ``step`` along its task's press direction (``normals``)."""
+    from .geometry import Pose
+
+    pose = Pose(sample["R"], sample["t"])
+    nrm = normals.get(int(sample.get("task", -1)))
+    path = ([pose] if nrm is None or step is None else
+            datagen.press_path(pose.R, pose.t, nrm, float(sample["depth"]), 0.0, step))
+    d0 = (np.asarray(sample["r_free"], np.float64) @ pose.R.T
+          if "r_free" in sample and np.any(sample["r_free"]) else None)
+    return path, d0
+
+
+def refined_contact(solver, scene, collider, sample: dict, normals: dict, step, free: dict):
+    """A stored sample solved again cold (``cold_press``) by ``solver``, a
+    ``fem.refine.RefinedSolver``: (its contact part (n, 3) at the simulation nodes, world,
+    as the sample's R r; the refined FemResult; seconds of the refined free relaxation, or
+    None when cached or at rest). A deformed configuration relaxes on the refined mesh
+    first (cached in ``free`` by configuration), as the generator does on its own mesh."""
+    import time
+
+    pr = solver.problem
+    x_s = scene.subspace.deform(sample["q"])
+    path, d0 = cold_press(sample, normals, step)
+    f_free, t_free = None, None
+    if d0 is not None:
+        ci = int(sample.get("config_index", -1))
+        if ci not in free:
+            t0 = time.perf_counter()
+            rf = solver.free_relaxation(x_s, collider)
+            if not (rf.converged and np.all(np.isfinite(rf.d))):
+                raise DataError(f"sample {sample.get('index')}: the free relaxation on the "
+                                f"refined mesh did not converge (residual {rf.residual:.3g})")
+            free[ci], t_free = rf.d, time.perf_counter() - t0
+        f_free = free[ci]
+    res = solver.solve(x_s, collider, path[0] if len(path) == 1 else path, f_free)
+    d = pr.restrict(res.d) - (0.0 if f_free is None else pr.restrict(f_free))
+    return d, res, t_free
+
+
+def stored_displacement(sample: dict) -> np.ndarray:
+    """(n, 3) world d of a stored sample's solve (its contact part plus r_free, if stored)."""
+    r = np.asarray(sample["r"], np.float64)
+    if "r_free" in sample:
+        r = r + np.asarray(sample["r_free"], np.float64)
+    return r @ np.asarray(sample["R"], np.float64).T
+
+
 def press_text(step: float | None) -> str:
     """How the held-out targets were solved, for the report."""
     if step is None:

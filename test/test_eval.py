@@ -170,6 +170,46 @@ def test_cold_fem_resolve_presses_like_the_stored_targets(pipeline):
     assert fem["max_relative_deviation_from_stored"] < 1e-3, fem
 
 
+def test_refined_ground_truth_scores_every_method_against_a_refined_solve(pipeline, tmp_path):
+    """--refine-samples: held-out samples solved again on the refined mesh, every method
+    scored against the stored target and the refined solution on the same samples; the
+    stored target's distance to it is the one contact-deform-fem --data reports."""
+    from contact_deform.cli.fem import main as fem_main
+    from contact_deform.errors import ConfigError
+
+    data, model, out = pipeline
+    a = cli_eval.parse_args(["--scene", SCENE, "--model", str(model), "--out", str(out),
+                             "--heldout", str(out / "heldout"), "--quick", "--no-progress",
+                             "--refine-samples", "1"])
+    es = cli_eval._settings(a)
+    assert es.refine_samples == 1 and es.refine_levels == 1
+    with pytest.raises(ConfigError, match="refine_samples"):
+        ev.EvalSettings(refine_samples=-1)
+    inp = cli_eval.build_inputs(a, es, log=lambda *x: None)
+    sub = inp.scene.subspace
+
+    def truth(s):
+        return sub.deform(s["q"]), np.asarray(s["r"], np.float64) @ np.asarray(s["R"]).T
+
+    g = ev.refined_ground_truth(inp, {"subspace_only": ev._Zero(sub), "truth": truth}, es,
+                                log=lambda *x: None)
+    assert len(g["samples"]) == 1 and all(g["converged"])
+    assert g["refined_nodes"] > inp.scene.mesh.n_nodes
+    m = g["methods"]
+    assert m["subspace_only"] == {"vs_stored": 1.0, "vs_refined": 1.0}
+    assert m["truth"]["vs_stored"] == 0.0
+    assert m["truth"]["vs_refined"] == pytest.approx(m["full_fem"]["vs_refined"], rel=1e-12)
+    summary = tmp_path / "fem.json"
+    assert fem_main(["--data", str(out / "heldout"), "--index", *map(str, g["samples"]),
+                     "--refine", "1", "--out", str(summary)]) == 0
+    ref = json.loads(summary.read_text())
+    assert m["full_fem"]["vs_refined"] == pytest.approx(
+        ref["target_difference_from_refined_mean"], rel=1e-6)
+    assert 0.01 < m["full_fem"]["vs_refined"] < 2.0
+    md = "\n".join(ev._refined_markdown(g))
+    assert "## The ground truth on a refined mesh" in md and "| subspace_only | 1.000 | 1.000 |" in md
+
+
 def test_score_matches_hand_computation(pipeline):
     _, _, out = pipeline
     scene = build_scene(SCENE, VARIANT)

@@ -3,6 +3,7 @@
     contact-deform-eval --scene S [--variant full|small] [--collider C] [--model MODEL.pt]
         [--data TRAIN_DIR] [--heldout HELDOUT_DIR] --out DIR [--quick]
         [--object-space MODEL.pt] [--dense MODEL.pt] [--jobs J] [--epochs N]
+        [--refine-samples K [--refine-levels N]]
 
 --model defaults to the shipped model models/<scene>_<collider>.pt; --data to the sample
 directory the model was trained on (its meta.data); held-out samples are generated into
@@ -50,6 +51,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--heldout-press-step", type=float, metavar="M",
                    help="held-out ground truth: each depth pressed from first touch in steps "
                         "of at most M metres (default 0.004); 0: one load step per depth")
+    p.add_argument("--refine-samples", type=int, metavar="K",
+                   help="also solve K held-out samples on the mesh refined 1:8 and score every "
+                        "method against that (the ground truth's own discretisation error; "
+                        "minutes a sample on the full scenes; default 0)")
+    p.add_argument("--refine-levels", type=int, metavar="N",
+                   help="refinements for --refine-samples (default 1)")
     p.add_argument("--epochs", type=int, help="epochs of everything trained here")
     p.add_argument("--widths", type=int, nargs="*", help="extra contact-centric widths to train")
     p.add_argument("--render", type=int, help="held-out samples to render")
@@ -67,6 +74,7 @@ def _settings(a):
         "heldout_locations": a.heldout_locations,
         "heldout_rotations": a.heldout_rotations, "heldout_depths": a.heldout_depths,
         "epochs": a.epochs, "render_samples": a.render, "jobs": a.jobs, "seed": a.seed,
+        "refine_samples": a.refine_samples, "refine_levels": a.refine_levels,
         "widths": tuple(a.widths) if a.widths is not None else None}.items() if v is not None}
     over["progress"] = not a.no_progress
     if a.heldout_press_step is not None:

@@ -9,6 +9,14 @@ outward normal, penetrating by --depth (--contact-node i or --contact-point x y 
 Default: the null-space solve (d in null(U^T)); --full: the plain full-space FEM with the
 scene's Dirichlet nodes (a free-floating scene instead fixes the 20% of nodes furthest from
 the contact, so that the full problem is well posed).
+
+Mesh convergence (fem/refine.py): --refine N solves the same contact again on the mesh
+refined 1:8 N times and reports, at the simulation nodes, how far the simulation mesh's
+solution is from the refined one (||d - d_refined|| / ||d_refined||) and the two contact
+forces. Stored samples: --data DIR --index K [K ...] solves samples of a generated set again
+from a cold start as the set was made (from the configuration's free relaxation; pressed
+from first touch if the set was pressed), on the simulation mesh (how far from the stored
+target) and, with --refine N, on the refined mesh; --out is then a .json summary.
 """
 from __future__ import annotations
 
@@ -23,22 +31,29 @@ from ..geometry import Pose, axis_angle_to_matrix
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="contact-deform-fem", description=__doc__.split("\n")[0])
-    p.add_argument("--scene", required=True)
+    p.add_argument("--scene", default=None, help="scene name (required unless --data)")
     p.add_argument("--variant", default="small", choices=["small", "full"])
-    p.add_argument("--collider", required=True, help="collider name in the scene")
+    p.add_argument("--collider", default=None,
+                   help="collider name in the scene (required unless --data)")
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--pose", nargs=7, type=float, metavar=("X", "Y", "Z", "QX", "QY", "QZ", "QW"),
                    help="collider world pose (position [m], quaternion x y z w)")
     g.add_argument("--contact-node", type=int, help="surface node the collider presses on")
     g.add_argument("--contact-point", nargs=3, type=float, metavar=("X", "Y", "Z"),
                    help="press on the surface node nearest to this rest-frame point [m]")
+    g.add_argument("--data", default=None,
+                   help="a generated sample directory: solve its samples --index again")
+    p.add_argument("--index", type=int, nargs="+", default=None,
+                   help="sample file indices of --data to solve again")
     p.add_argument("--depth", type=float, default=None, help="penetration depth [m] "
                    "(--contact-node/--contact-point; default: half the scene's max depth for the collider)")
     p.add_argument("--rotation", nargs=3, type=float, default=(0.0, 0.0, 0.0),
                    metavar=("AX", "AY", "AZ"), help="collider rotation, axis-angle [rad]")
     p.add_argument("--steps", type=int, default=1, help="load steps along the depth")
     p.add_argument("--full", action="store_true", help="plain full-space FEM (no null space)")
-    p.add_argument("--out", required=True, help="output .npz")
+    p.add_argument("--refine", type=int, default=0, metavar="N",
+                   help="also solve on the mesh refined 1:8 N times (mesh convergence)")
+    p.add_argument("--out", required=True, help="output .npz (--data: output .json)")
     p.add_argument("--picture", default=None, help="output .png (surface coloured by |d|)")
     return p
 
@@ -104,46 +119,181 @@ def picture(path: str, mesh, x: np.ndarray, d: np.ndarray, title: str) -> None:
     plt.close(fig)
 
 
+def _check_args(args) -> None:
+    if args.refine < 0:
+        raise ConfigError(f"--refine must be >= 0 (refinement levels), got {args.refine}")
+    if args.data is not None:
+        if not args.index:
+            raise ConfigError("--data needs --index K [K ...] (the samples to solve again)")
+        if args.full or args.picture:
+            raise ConfigError("--data solves stored null-space samples: --full and --picture "
+                              "do not apply")
+        if not str(args.out).endswith(".json"):
+            raise ConfigError(f"--data writes a .json summary: --out must end in .json, got "
+                              f"{args.out!r}")
+        return
+    if args.index:
+        raise ConfigError("--index needs --data DIR")
+    for flag in ("scene", "collider"):
+        if getattr(args, flag) is None:
+            raise ConfigError(f"--{flag} is required (unless --data)")
+
+
+def _solve(scene, col, pose, x_s, point, settings, full: bool, refine: int):
+    """(result on the simulation mesh, refined result or None, RefinedProblem or None)."""
+    from ..fem.refine import RefinedProblem, RefinedSolver, refined_fixed_nodes
+    from ..fem.solver import NullSpaceSolver, solve_full
+
+    mesh = scene.mesh
+    if full:
+        fixed = np.asarray(scene.fixed_nodes, np.int64)
+        if fixed.size == 0:  # free-floating object: hold the far side
+            dist = np.linalg.norm(x_s - point, axis=1)
+            fixed = np.flatnonzero(dist >= np.quantile(dist, 0.8))
+        res = solve_full(mesh, scene.material, col, pose, fixed, settings, x0=x_s)
+        res.d = res.x - x_s
+        if not refine:
+            return res, None, None
+        pr = RefinedProblem(mesh, scene.subspace.basis, fixed, refine)
+        xf = pr.lift(x_s)
+        ref = solve_full(pr.mesh, scene.material, col, pose,
+                         refined_fixed_nodes(fixed, pr.P), settings, x0=xf)
+        ref.d = ref.x - xf
+        return res, ref, pr
+    res = NullSpaceSolver(mesh, scene.material, scene.subspace.basis, scene.fixed_nodes,
+                          settings).solve(x_s, col, pose)
+    if not refine:
+        return res, None, None
+    rs = RefinedSolver(mesh, scene.material, scene.subspace.basis, scene.fixed_nodes,
+                       settings, refine)
+    return res, rs.solve(x_s, col, pose), rs.problem
+
+
+def _convergence_text(res, ref, pr) -> str:
+    from ..fem.refine import relative_difference
+
+    diff = relative_difference(pr.restrict(ref.d), res.d)
+    return (f"refined {pr.levels}x ({pr.mesh.n_nodes} nodes, {len(pr.mesh.tets)} tets): "
+            f"{ref.iterations} Newton iterations, {ref.seconds:.1f} s, converged="
+            f"{ref.converged}; at the simulation nodes ||d - d_refined|| / ||d_refined|| = "
+            f"{diff:.3f}; |force| {np.linalg.norm(res.force):.4g} N (refined "
+            f"{np.linalg.norm(ref.force):.4g} N)"), diff
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        from ..fem.solver import NullSpaceSolver, SolverSettings, solve_full
+        _check_args(args)
+        if args.data is not None:
+            return _stored(args)
+        from ..fem.solver import SolverSettings
         from ..scenes import build_scene
 
         scene = build_scene(args.scene, args.variant)
         mesh = scene.mesh
         x_s, col, pose, point = _contact_setup(scene, args)
         settings = SolverSettings(load_steps=max(1, args.steps))
-        if args.full:
-            fixed = np.asarray(scene.fixed_nodes, np.int64)
-            if fixed.size == 0:  # free-floating object: hold the far side
-                dist = np.linalg.norm(x_s - point, axis=1)
-                fixed = np.flatnonzero(dist >= np.quantile(dist, 0.8))
-            res = solve_full(mesh, scene.material, col, pose, fixed, settings, x0=x_s)
-            res.d = res.x - x_s
-        else:
-            solver = NullSpaceSolver(mesh, scene.material, scene.subspace.basis,
-                                     scene.fixed_nodes, settings)
-            res = solver.solve(x_s, col, pose)
+        res, ref, pr = _solve(scene, col, pose, x_s, point, settings, args.full, args.refine)
     except ContactDeformError as exc:
         print(f"contact-deform-fem: error: {exc}", file=sys.stderr)
         return 2
+    extra = {}
+    if ref is not None:
+        text, diff = _convergence_text(res, ref, pr)
+        extra = dict(refine_levels=pr.levels, refined_nodes=pr.mesh.n_nodes,
+                     displacement_refined=pr.restrict(ref.d), contact_force_refined=ref.force,
+                     converged_refined=ref.converged, seconds_refined=ref.seconds,
+                     refine_relative_difference=diff)
     np.savez(args.out, nodes=res.x, rest=mesh.nodes, x_s=x_s, displacement=res.d,
              contact_force=res.force, iterations=res.iterations,
              cg_iterations=res.cg_iterations, residual=res.residual,
              converged=res.converged, seconds=res.seconds,
              max_penetration=res.max_penetration, pose=pose.matrix(),
              collider=args.collider, scene=scene.name, variant=scene.variant,
-             scene_digest=scene.digest(), method="full" if args.full else "nullspace")
+             scene_digest=scene.digest(), method="full" if args.full else "nullspace", **extra)
     print(f"{scene.name}/{scene.variant} {args.collider}: {'full' if args.full else 'null-space'}"
           f" solve, {res.iterations} Newton / {res.cg_iterations} CG iterations, "
           f"{res.seconds:.2f} s, converged={res.converged}, residual={res.residual:.2e}, "
           f"force={np.array2string(res.force, precision=4)} N, "
           f"max |d|={np.abs(res.d).max():.3e} m -> {args.out}")
+    if ref is not None:
+        print(text)
     if args.picture:
         picture(args.picture, mesh, res.x, res.d,
                 f"{scene.name} / {args.collider}: |F| = {np.linalg.norm(res.force):.3g} N")
-    return 0 if res.converged else 1
+    return 0 if res.converged and (ref is None or ref.converged) else 1
+
+
+def _stored(args) -> int:
+    """--data DIR --index K ...: the samples solved again from a cold start (as
+    ``evaluate.fem_inprocess``), on the simulation mesh and, with --refine, refined."""
+    import json
+    from pathlib import Path
+
+    from ..config import from_dict
+    from ..fem.refine import RefinedSolver, relative_difference
+    from ..fem.solver import NullSpaceSolver, SolverSettings
+    from ..field.data import SampleSet
+    from ..heldout import (cold_press, heldout_press_step, refined_contact, stored_displacement,
+                           task_normals)
+    from ..scenes import build_scene
+
+    ss = SampleSet(args.data)
+    meta = ss.meta
+    for flag, key in (("scene", "scene"), ("collider", "collider")):
+        given = getattr(args, flag)
+        if given is not None and given != meta.get(key):
+            raise ConfigError(f"--{flag} {given!r} differs from {args.data}'s {meta.get(key)!r}")
+    scene = build_scene(meta["scene"], meta.get("variant", "full"))
+    if meta.get("scene_digest") != scene.digest():
+        raise ConfigError(f"{args.data}: made for scene digest {meta.get('scene_digest')}, but "
+                          f"{scene.name}/{scene.variant} is now {scene.digest()}")
+    col = scene.colliders[meta["collider"]]
+    settings = from_dict(SolverSettings, dict(meta.get("solver", {})), "meta.solver")
+    step, normals = heldout_press_step(meta), task_normals(args.data, meta)
+    solver = NullSpaceSolver(scene.mesh, scene.material, scene.subspace.basis,
+                             scene.fixed_nodes, settings)
+    refined = (RefinedSolver(scene.mesh, scene.material, scene.subspace.basis,
+                             scene.fixed_nodes, settings, args.refine) if args.refine else None)
+    free: dict = {}
+    records, ok = [], True
+    for k in args.index:
+        s = ss.load(int(k))
+        R = np.asarray(s["R"], np.float64)
+        path, d0 = cold_press(s, normals, step)
+        x_s = scene.subspace.deform(s["q"])
+        res = solver.solve(x_s, col, path, d0)
+        d_free = np.zeros_like(x_s) if d0 is None else d0
+        gt = stored_displacement(s)
+        r_stored = np.asarray(s["r"], np.float64)
+        rec = {"index": int(k), "depth": float(s["depth"]), "load_steps": len(path),
+               "converged": bool(res.converged), "seconds": res.seconds,
+               "force": res.force.tolist(),
+               "difference_from_stored": relative_difference(gt, res.d)}
+        if refined is not None:
+            d_ref, ref, t_free = refined_contact(refined, scene, col, s, normals, step, free)
+            pr = refined.problem
+            if t_free is not None:
+                rec["seconds_refined_free_relaxation"] = t_free
+            rec.update(refine_levels=pr.levels, refined_nodes=pr.mesh.n_nodes,
+                       converged_refined=bool(ref.converged), seconds_refined=ref.seconds,
+                       force_refined=ref.force.tolist(),
+                       # the contact parts (what the field learns), at the simulation nodes
+                       target_difference_from_refined=relative_difference(d_ref @ R, r_stored),
+                       resolve_difference_from_refined=relative_difference(
+                           d_ref @ R, (res.d - d_free) @ R))
+            ok &= bool(ref.converged)
+        ok &= bool(res.converged)
+        records.append(rec)
+        print(json.dumps(rec), flush=True)
+    summary = {"data": str(args.data), "scene": scene.name, "variant": scene.variant,
+               "collider": meta["collider"], "press_step": step, "refine": args.refine,
+               "samples": records}
+    if args.refine:
+        summary["target_difference_from_refined_mean"] = float(np.mean(
+            [r["target_difference_from_refined"] for r in records]))
+    Path(args.out).write_text(json.dumps(summary, indent=1))
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":  # pragma: no cover

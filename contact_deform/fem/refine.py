@@ -1,0 +1,141 @@
+"""Mesh convergence of the ground truth: the same contact solve on a uniformly refined copy
+of the simulation mesh, read back at the simulation nodes.
+
+The training targets (paper Section 4.3) are FEM solutions on the simulation mesh itself.
+Where a collider's contact patch spans only a few tets, that solution is far from the
+continuum one; how far is measured by solving again on the mesh refined 1:8 (every edge
+split at its midpoint), where the simulation nodes are still nodes (the first n) and
+the subspace carries over exactly: the refined basis is U_f = P U and x_s,f = P x_s, P the
+linear interpolation from the simulation nodes (both meshes describe the same linear
+field x_s). The null-space constraint is U_f^T d_f = 0 on the refined mesh, the same
+discrete constraint at the finer resolution. A node is fixed (Dirichlet) on the refined
+mesh where all its parents are.
+
+Red refinement after J. Bey, "Tetrahedral grid refinement" (Computing 55, 1995): the four
+corner tets, and the inner octahedron cut along its shortest diagonal. All eight children
+have 1/8 of the parent's volume, and neighbouring tets split their shared face the same
+way, so the refined mesh is conforming.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..errors import MeshError
+from ..mesh import TetMesh, orient_tets
+
+# a tet's six edges, in the order (ab, ac, ad, bc, bd, cd)
+_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
+# the octahedron's three diagonals (pairs of opposite edge midpoints, as indices into
+# _EDGES) and, for each, the other four midpoints in cyclic order around it
+_DIAGONALS = np.array([[0, 5], [1, 4], [2, 3]], dtype=np.int64)  # ab-cd, ac-bd, ad-bc
+_CYCLES = np.array([[1, 2, 4, 3], [0, 3, 5, 2], [0, 1, 5, 4]], dtype=np.int64)
+
+
+def refine_tets(mesh: TetMesh) -> tuple[TetMesh, sp.csr_matrix]:
+    """(refined mesh, P): the 1:8 red refinement of ``mesh`` and the (n_f, n) linear
+    interpolation P from its nodes (x_f = P x). The first n refined nodes are the
+    original nodes, in order; the others are the edge midpoints."""
+    X, T = mesh.nodes, mesh.tets
+    n = len(X)
+    if len(T) == 0:
+        raise MeshError("refine_tets: the mesh has no tets")
+    e = np.sort(T[:, _EDGES].reshape(-1, 2), axis=1)
+    edges, inv = np.unique(e, axis=0, return_inverse=True)
+    mid = inv.reshape(-1, 6) + n  # (m, 6) midpoint node of each tet edge
+    Xf = np.vstack([X, 0.5 * (X[edges[:, 0]] + X[edges[:, 1]])])
+    a, b, c, d = T.T
+    ab, ac, ad, bc, bd, cd = mid.T
+    corners = [np.stack(v, axis=1) for v in ((a, ab, ac, ad), (ab, b, bc, bd),
+                                             (ac, bc, c, cd), (ad, bd, cd, d))]
+    # the octahedron: cut along its shortest diagonal (the best-shaped children)
+    length = np.stack([np.linalg.norm(Xf[mid[:, i]] - Xf[mid[:, j]], axis=1)
+                       for i, j in _DIAGONALS], axis=1)
+    k = np.argmin(length, axis=1)
+    p, q = (np.take_along_axis(mid, _DIAGONALS[k][:, [i]], axis=1)[:, 0] for i in (0, 1))
+    cyc = np.take_along_axis(mid, _CYCLES[k], axis=1)  # (m, 4)
+    inner = [np.stack([p, q, cyc[:, i], cyc[:, (i + 1) % 4]], axis=1) for i in range(4)]
+    fine = TetMesh(Xf, orient_tets(Xf, np.concatenate(corners + inner)))
+    m = len(edges)
+    rows = np.concatenate([np.arange(n), n + np.arange(m), n + np.arange(m)])
+    cols = np.concatenate([np.arange(n), edges[:, 0], edges[:, 1]])
+    vals = np.concatenate([np.ones(n), np.full(2 * m, 0.5)])
+    return fine, sp.csr_matrix((vals, (rows, cols)), shape=(n + m, n))
+
+
+def refined_fixed_nodes(fixed_nodes, P: sp.spmatrix) -> np.ndarray:
+    """Refined nodes that are fixed: those whose parents (the nonzeros of their row of P)
+    are all fixed nodes."""
+    P = sp.csr_matrix(P)
+    fixed = np.zeros(P.shape[1], bool)
+    if fixed_nodes is not None and len(fixed_nodes):
+        fixed[np.asarray(fixed_nodes, dtype=np.int64)] = True
+    parents = np.diff(P.indptr)
+    fixed_parents = np.add.reduceat(fixed[P.indices].astype(np.int64), P.indptr[:-1]) \
+        if P.nnz else np.zeros(P.shape[0], np.int64)
+    return np.flatnonzero((parents > 0) & (fixed_parents == parents))
+
+
+class RefinedProblem:
+    """A simulation mesh refined ``levels`` times (1:8 each), with its subspace basis and
+    Dirichlet nodes carried over: ``mesh``, ``P`` (n_f, n), ``basis`` (3 n_f, k),
+    ``fixed_nodes``. ``lift`` and ``restrict`` move node arrays between the meshes."""
+
+    def __init__(self, mesh: TetMesh, basis: sp.spmatrix, fixed_nodes=None, levels: int = 1):
+        if int(levels) != levels or levels < 1:
+            raise MeshError(f"refinement levels must be an integer >= 1, got {levels!r}")
+        self.coarse, self.levels = mesh, int(levels)
+        P = sp.identity(mesh.n_nodes, format="csr")
+        fine = mesh
+        for _ in range(self.levels):
+            fine, Pk = refine_tets(fine)
+            P = sp.csr_matrix(Pk @ P)
+        self.mesh, self.P = fine, P
+        self.basis = sp.csr_matrix(sp.kron(P, sp.identity(3), format="csr") @ sp.csr_matrix(basis))
+        self.fixed_nodes = refined_fixed_nodes(fixed_nodes, P)
+
+    def lift(self, x: np.ndarray) -> np.ndarray:
+        """(n, 3) -> (n_f, 3): linear interpolation (exact for x_s, which is linear in X)."""
+        return np.asarray(self.P @ np.asarray(x, dtype=np.float64).reshape(-1, 3))
+
+    def restrict(self, x: np.ndarray) -> np.ndarray:
+        """(n_f, 3) -> (n, 3): the values at the simulation nodes (the first n)."""
+        return np.asarray(x).reshape(-1, 3)[: self.coarse.n_nodes]
+
+
+def relative_difference(d_refined: np.ndarray, d: np.ndarray) -> float:
+    """||d - d_refined|| / ||d_refined|| over the simulation nodes (0 when both vanish)."""
+    ref = float(np.linalg.norm(d_refined))
+    diff = float(np.linalg.norm(np.asarray(d) - np.asarray(d_refined)))
+    return diff / ref if ref > 0 else (0.0 if diff == 0 else float("inf"))
+
+
+class RefinedSolver:
+    """The null-space contact solve (``NullSpaceSolver``, Sec. 4.3) on the refined mesh of a
+    ``RefinedProblem``. ``solve`` takes simulation-mesh x_s (n, 3) and a warm start on the
+    refined mesh (n_f, 3) or None; ``free_relaxation`` is the solve with no collider in reach
+    (what the generator subtracts from a deformed configuration's targets)."""
+
+    def __init__(self, mesh: TetMesh, material, basis: sp.spmatrix, fixed_nodes=None,
+                 settings=None, levels: int = 1):
+        from .solver import NullSpaceSolver
+
+        self.problem = RefinedProblem(mesh, basis, fixed_nodes, levels)
+        pr = self.problem
+        self.solver = NullSpaceSolver(pr.mesh, material, pr.basis, pr.fixed_nodes, settings)
+
+    def solve(self, x_s: np.ndarray, collider, pose, d0=None):
+        return self.solver.solve(self.problem.lift(x_s), collider, pose, d0)
+
+    def free_relaxation(self, x_s: np.ndarray, collider):
+        return self.solver.solve(self.problem.lift(x_s), collider,
+                                 far_pose(self.problem.lift(x_s)))
+
+
+def far_pose(x: np.ndarray):
+    """A collider pose far out of reach of the nodes x (the no-contact solve)."""
+    from ..geometry import Pose
+
+    x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
+    span = float(np.ptp(x, axis=0).max())
+    return Pose(np.eye(3), x.mean(axis=0) + np.array([0.0, 0.0, 100.0 * span + 10.0]))
