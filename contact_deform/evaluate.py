@@ -741,8 +741,10 @@ def _refined_markdown(g: dict | None) -> list[str]:
     n = len(g["samples"])
     L = ["## The ground truth on a refined mesh", "",
          f"{n} held-out sample{'s' if n != 1 else ''} (files {', '.join(map(str, g['samples']))})"
-         f" solved again on the simulation mesh refined 1:8 {g['levels']}x ({g['refined_nodes']}"
-         f" nodes, {g['seconds_per_solve']:.0f} s a solve; `contact-deform-fem --refine`), read "
+         f" solved again on the simulation mesh refined "
+         f"{'once' if g['levels'] == 1 else str(g['levels']) + ' times'} (1:8, every edge split; "
+         f"{g['refined_nodes']} nodes, {g['seconds_per_solve']:.0f} s a solve; "
+         "`contact-deform-fem --refine`), read "
          "at the simulation nodes. full_fem is the stored ground truth, the FEM on the "
          "simulation mesh: its error against the refined solution is the ground truth's own "
          "discretisation error. Mean relative error over these samples:", "",

@@ -142,16 +142,20 @@ def test_cli_fem_refuses_bad_flags(tmp_path, capsys, bad, msg):
     assert not (tmp_path / "x.npz").exists()
 
 
-def test_cli_fem_refine_reports_the_convergence(tmp_path, capsys):
+@pytest.mark.parametrize("full", [False, True])
+def test_cli_fem_refine_reports_the_convergence(tmp_path, capsys, full):
     from contact_deform.cli.fem import main
 
     out = tmp_path / "c.npz"
     rc = main(["--scene", "jelly", "--variant", "small", "--collider", "sphere",
                "--contact-point", "0", "0", "1", "--depth", "0.004", "--refine", "1",
-               "--out", str(out)])
+               "--out", str(out)] + (["--full", "--steps", "4"] if full else []))
+    # (the plain full-space Newton needs the load steps on the refined mesh: in one step it
+    # stops unconverged and the command exits 1)
     assert rc == 0
     z = np.load(out)
     assert int(z["refine_levels"]) == 1 and z["displacement_refined"].shape == z["rest"].shape
+    assert str(z["method"]) == ("full" if full else "nullspace")
     diff = np.linalg.norm(z["displacement"] - z["displacement_refined"]) / \
         np.linalg.norm(z["displacement_refined"])
     np.testing.assert_allclose(float(z["refine_relative_difference"]), diff, rtol=1e-12)

@@ -169,11 +169,12 @@ def _solve(scene, col, pose, x_s, point, settings, full: bool, refine: int):
     return res, rs.solve(x_s, col, pose), rs.problem
 
 
-def _convergence_text(res, ref, pr) -> str:
+def _convergence_text(res, ref, pr) -> tuple[str, float]:
     from ..fem.refine import relative_difference
 
     diff = relative_difference(pr.restrict(ref.d), res.d)
-    return (f"refined {pr.levels}x ({pr.mesh.n_nodes} nodes, {len(pr.mesh.tets)} tets): "
+    times = "once" if pr.levels == 1 else f"{pr.levels} times"
+    return (f"refined {times} ({pr.mesh.n_nodes} nodes, {len(pr.mesh.tets)} tets): "
             f"{ref.iterations} Newton iterations, {ref.seconds:.1f} s, converged="
             f"{ref.converged}; at the simulation nodes ||d - d_refined|| / ||d_refined|| = "
             f"{diff:.3f}; |force| {np.linalg.norm(res.force):.4g} N (refined "
