@@ -6,10 +6,11 @@ Where a collider's contact patch spans only a few tets, that solution is far fro
 continuum one; how far is measured by solving again on the mesh refined 1:8 (every edge
 split at its midpoint), where the simulation nodes are still nodes (the first n) and
 the subspace carries over exactly: the refined basis is U_f = P U and x_s,f = P x_s, P the
-linear interpolation from the simulation nodes (both meshes describe the same linear
-field x_s). The null-space constraint is U_f^T d_f = 0 on the refined mesh, the same
-discrete constraint at the finer resolution. A node is fixed (Dirichlet) on the refined
-mesh where all its parents are.
+linear interpolation from the simulation nodes (the refined subspace is the coarse one
+interpolated linearly over each tet: both meshes describe the same motion x_s). The
+null-space constraint is U_f^T d_f = 0 on the refined mesh, the same discrete constraint at
+the finer resolution. A node is fixed (Dirichlet) on the refined mesh where all its parents
+are.
 
 Red refinement after J. Bey, "Tetrahedral grid refinement" (Computing 55, 1995): the four
 corner tets, and the inner octahedron cut along its shortest diagonal. All eight children
