@@ -251,7 +251,7 @@ def _fresh_preconditioner(solver) -> None:
 
 def _free_relaxation(config_index: int, q: np.ndarray, xs: np.ndarray) -> np.ndarray:
     """(n, 3) null-space relaxation of x_s with no collider in reach (cached per configuration)."""
-    from .fem.refine import far_pose
+    from .fem.solver import far_pose
 
     cache = _STATE["free"]
     scene = _STATE["scene"]

@@ -475,12 +475,11 @@ def fem_inprocess(inp: Inputs, k: int) -> dict | None:
     normals = task_normals(inp.heldout_dir, meta)
     ms, dev, steps = [], [], []
     for s in inp.heldout[:k]:
-        path, d0 = cold_press(s, normals, step)
+        load, d0 = cold_press(s, normals, step)
         t0 = time.perf_counter()
-        res = solver.solve(scene.subspace.deform(s["q"]), col,
-                           path[0] if len(path) == 1 else path, d0)
+        res = solver.solve(scene.subspace.deform(s["q"]), col, load, d0)
         ms.append((time.perf_counter() - t0) * 1e3)
-        steps.append(len(path))
+        steps.append(len(load) if isinstance(load, list) else 1)
         gt = stored_displacement(s)
         dev.append(float(np.abs(res.d - gt).max() / max(np.abs(gt).max(), 1e-300)))
     return {"ms_per_eval_cold": float(np.median(ms)), "samples": len(ms),

@@ -95,10 +95,12 @@ def task_normals(sample_dir: Path, meta: dict) -> dict:
 
 
 def cold_press(sample: dict, normals: dict, step: float | None):
-    """(load path, warm start) that solve a stored sample again from a cold start as its
-    set was made: from the configuration's free relaxation (the generator's start for
-    every task: d0 = R r_free, None at rest) and, for a pressed set, from first touch in
-    load steps of at most ``step`` along its task's press direction (``normals``)."""
+    """(load, warm start) that solve a stored sample again from a cold start as its set was
+    made: from the configuration's free relaxation (the generator's start for every task:
+    d0 = R r_free, None at rest) and, for a pressed set, from first touch in load steps of
+    at most ``step`` along its task's press direction (``normals``). The load is what the
+    generator hands the solver: one Pose (the solver's own load_steps then apply) or the
+    press path of several."""
     from .geometry import Pose
 
     pose = Pose(sample["R"], sample["t"])
@@ -107,7 +109,7 @@ def cold_press(sample: dict, normals: dict, step: float | None):
             datagen.press_path(pose.R, pose.t, nrm, float(sample["depth"]), 0.0, step))
     d0 = (np.asarray(sample["r_free"], np.float64) @ pose.R.T
           if "r_free" in sample and np.any(sample["r_free"]) else None)
-    return path, d0
+    return (path[0] if len(path) == 1 else path), d0
 
 
 def refined_contact(solver, scene, collider, sample: dict, normals: dict, step, free: dict):
@@ -120,7 +122,7 @@ def refined_contact(solver, scene, collider, sample: dict, normals: dict, step, 
 
     pr = solver.problem
     x_s = scene.subspace.deform(sample["q"])
-    path, d0 = cold_press(sample, normals, step)
+    load, d0 = cold_press(sample, normals, step)
     f_free, t_free = None, None
     if d0 is not None:
         ci = int(sample.get("config_index", -1))
@@ -132,7 +134,7 @@ def refined_contact(solver, scene, collider, sample: dict, normals: dict, step, 
                                 f"refined mesh did not converge (residual {rf.residual:.3g})")
             free[ci], t_free = rf.d, time.perf_counter() - t0
         f_free = free[ci]
-    res = solver.solve(x_s, collider, path[0] if len(path) == 1 else path, f_free)
+    res = solver.solve(x_s, collider, load, f_free)
     d = pr.restrict(res.d) - (0.0 if f_free is None else pr.restrict(f_free))
     return d, res, t_free
 

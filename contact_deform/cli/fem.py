@@ -261,13 +261,13 @@ def _stored(args) -> int:
     for k in args.index:
         s = ss.load(int(k))
         R = np.asarray(s["R"], np.float64)
-        path, d0 = cold_press(s, normals, step)
+        load, d0 = cold_press(s, normals, step)
         x_s = scene.subspace.deform(s["q"])
-        res = solver.solve(x_s, col, path, d0)
+        res = solver.solve(x_s, col, load, d0)
         d_free = np.zeros_like(x_s) if d0 is None else d0
         gt = stored_displacement(s)
         r_stored = np.asarray(s["r"], np.float64)
-        rec = {"index": int(k), "depth": float(s["depth"]), "load_steps": len(path),
+        rec = {"index": int(k), "depth": float(s["depth"]), "load_steps": len(load) if isinstance(load, list) else 1,
                "converged": bool(res.converged), "seconds": res.seconds,
                "force": res.force.tolist(),
                "difference_from_stored": relative_difference(gt, res.d)}

@@ -129,14 +129,7 @@ class RefinedSolver:
         return self.solver.solve(self.problem.lift(x_s), collider, pose, d0)
 
     def free_relaxation(self, x_s: np.ndarray, collider):
-        return self.solver.solve(self.problem.lift(x_s), collider,
-                                 far_pose(self.problem.lift(x_s)))
+        from .solver import far_pose
 
-
-def far_pose(x: np.ndarray):
-    """A collider pose far out of reach of the nodes x (the no-contact solve)."""
-    from ..geometry import Pose
-
-    x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
-    span = float(np.ptp(x, axis=0).max())
-    return Pose(np.eye(3), x.mean(axis=0) + np.array([0.0, 0.0, 100.0 * span + 10.0]))
+        x = self.problem.lift(x_s)
+        return self.solver.solve(x, collider, far_pose(x))

@@ -350,6 +350,13 @@ def load_path(collider: Collider, pose: Pose, x_surface: np.ndarray, steps: int)
     return [Pose(pose.R, pose.t + (1.0 - j / steps) * back) for j in range(1, steps + 1)]
 
 
+def far_pose(x: np.ndarray) -> Pose:
+    """A collider pose far out of reach of the nodes x (the no-contact solve)."""
+    x = np.asarray(x, dtype=np.float64).reshape(-1, 3)
+    span = float(np.ptp(x, axis=0).max())
+    return Pose(np.eye(3), x.mean(axis=0) + np.array([0.0, 0.0, 100.0 * span + 10.0]))
+
+
 def _as_path(collider, pose, x_surface, settings) -> list[Pose]:
     if isinstance(pose, Pose):
         return load_path(collider, pose, x_surface, settings.load_steps)
