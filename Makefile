@@ -44,9 +44,12 @@ GEN_jelly_star := --scene jelly --collider star --configurations 5 --locations 1
 # 0.856 held out, 1 x 120 0.802; 240 locations: 0.699 against 0.720 from 120 on one spread
 # held-out set), the shared first-layer block, validation by location; the stiffness-oblique
 # projector and width 128 (0.596 on that set; session 14); the contact direction as an input
-# (0.586, seed 1 0.562, against 0.596 and 0.601 without; session 15)
-TRAIN_duck_sphere := --shared-handles --val-by location --frame translation --loss projected --projection nullspace_stiffness --depth-input --direction-input --lr 0.003 --reach-max 0.04 --epochs 400 --width 128
-GEN_duck_sphere := --scene duck --collider sphere --configurations 1 --locations 240 --rotations 1 --depths 2 --jobs 2
+# (0.586, seed 1 0.562, against 0.596 and 0.601 without; session 15); 4 configurations x 240 locations
+# (1,908 samples; the first configuration is the rest state, as before) and 200 epochs: seeds 0 / 1 / 2
+# score 0.572 / 0.554 / 0.538 held out (one configuration: 0.585 / 0.561); seed 2 has the best
+# validation error of the three (0.620 against 0.641 / 0.636) and is shipped (session 18)
+TRAIN_duck_sphere := --shared-handles --val-by location --frame translation --loss projected --projection nullspace_stiffness --depth-input --direction-input --lr 0.003 --reach-max 0.04 --epochs 200 --width 128 --seed 2
+GEN_duck_sphere := --scene duck --collider sphere --configurations 4 --locations 240 --rotations 1 --depths 2 --jobs 2
 TRAIN_duck_fingertip := --shared-handles --val-by location
 GEN_duck_fingertip := --scene duck --collider fingertip --configurations 3 --locations 40 --rotations 1 --depths 2
 TRAIN_hand_cube := --outlier-ratio 3
