@@ -462,12 +462,13 @@ def fem_inprocess(inp: Inputs, k: int) -> dict | None:
     target (max |d - R r| / max |R r|)."""
     if k <= 0:
         return None
-    from .fem.solver import NullSpaceSolver, SolverSettings
-    from .heldout import cold_press, stored_displacement, task_normals
+    from .fem.solver import NullSpaceSolver
+    from .heldout import (cold_press, load_steps, set_solver_settings, stored_displacement,
+                          task_normals)
 
     scene = inp.scene
     meta = SampleSet(inp.heldout_dir).meta
-    settings = from_dict(SolverSettings, dict(meta.get("solver", {})), "heldout meta.solver")
+    settings = set_solver_settings(meta, "heldout meta.solver")
     solver = NullSpaceSolver(scene.mesh, scene.material, scene.subspace.basis,
                              scene.fixed_nodes, settings)
     col = scene.colliders[inp.collider]
@@ -479,7 +480,7 @@ def fem_inprocess(inp: Inputs, k: int) -> dict | None:
         t0 = time.perf_counter()
         res = solver.solve(scene.subspace.deform(s["q"]), col, load, d0)
         ms.append((time.perf_counter() - t0) * 1e3)
-        steps.append(len(load) if isinstance(load, list) else 1)
+        steps.append(load_steps(load))
         gt = stored_displacement(s)
         dev.append(float(np.abs(res.d - gt).max() / max(np.abs(gt).max(), 1e-300)))
     return {"ms_per_eval_cold": float(np.median(ms)), "samples": len(ms),
@@ -497,12 +498,11 @@ def refined_ground_truth(inp: Inputs, fns: dict, es: EvalSettings, log=print) ->
     if k <= 0:
         return None
     from .fem.refine import RefinedSolver, relative_difference
-    from .fem.solver import SolverSettings
-    from .heldout import refined_contact, task_normals
+    from .heldout import refined_contact, set_solver_settings, task_normals
 
     scene = inp.scene
     meta = SampleSet(inp.heldout_dir).meta
-    settings = from_dict(SolverSettings, dict(meta.get("solver", {})), "heldout meta.solver")
+    settings = set_solver_settings(meta, "heldout meta.solver")
     rs = RefinedSolver(scene.mesh, scene.material, scene.subspace.basis, scene.fixed_nodes,
                        settings, es.refine_levels)
     pr, col = rs.problem, scene.colliders[inp.collider]

@@ -94,6 +94,18 @@ def task_normals(sample_dir: Path, meta: dict) -> dict:
     return {int(t["task"]): t["normal"] for t in json.loads(plan_file.read_text())["tasks"]}
 
 
+def set_solver_settings(meta: dict, where: str = "meta.solver"):
+    """The ``SolverSettings`` a sample set was solved with (its meta.json's solver record)."""
+    from .fem.solver import SolverSettings
+
+    return from_dict(SolverSettings, dict(meta.get("solver", {})), where)
+
+
+def load_steps(load) -> int:
+    """Load steps of a ``cold_press`` load: its path's length, 1 for a single Pose."""
+    return len(load) if isinstance(load, list) else 1
+
+
 def cold_press(sample: dict, normals: dict, step: float | None):
     """(load, warm start) that solve a stored sample again from a cold start as its set was
     made: from the configuration's free relaxation (the generator's start for every task:

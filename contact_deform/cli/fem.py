@@ -231,12 +231,11 @@ def _stored(args) -> int:
     import json
     from pathlib import Path
 
-    from ..config import from_dict
     from ..fem.refine import RefinedSolver, relative_difference
-    from ..fem.solver import NullSpaceSolver, SolverSettings
+    from ..fem.solver import NullSpaceSolver
     from ..field.data import SampleSet
-    from ..heldout import (cold_press, heldout_press_step, refined_contact, stored_displacement,
-                           task_normals)
+    from ..heldout import (cold_press, heldout_press_step, load_steps, refined_contact,
+                           set_solver_settings, stored_displacement, task_normals)
     from ..scenes import build_scene
 
     ss = SampleSet(args.data)
@@ -250,7 +249,7 @@ def _stored(args) -> int:
         raise ConfigError(f"{args.data}: made for scene digest {meta.get('scene_digest')}, but "
                           f"{scene.name}/{scene.variant} is now {scene.digest()}")
     col = scene.colliders[meta["collider"]]
-    settings = from_dict(SolverSettings, dict(meta.get("solver", {})), "meta.solver")
+    settings = set_solver_settings(meta)
     step, normals = heldout_press_step(meta), task_normals(args.data, meta)
     solver = NullSpaceSolver(scene.mesh, scene.material, scene.subspace.basis,
                              scene.fixed_nodes, settings)
@@ -267,7 +266,7 @@ def _stored(args) -> int:
         d_free = np.zeros_like(x_s) if d0 is None else d0
         gt = stored_displacement(s)
         r_stored = np.asarray(s["r"], np.float64)
-        rec = {"index": int(k), "depth": float(s["depth"]), "load_steps": len(load) if isinstance(load, list) else 1,
+        rec = {"index": int(k), "depth": float(s["depth"]), "load_steps": load_steps(load),
                "converged": bool(res.converged), "seconds": res.seconds,
                "force": res.force.tolist(),
                "difference_from_stored": relative_difference(gt, res.d)}
