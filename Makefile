@@ -47,8 +47,11 @@ GEN_jelly_star := --scene jelly --collider star --configurations 5 --locations 1
 # (0.586, seed 1 0.562, against 0.596 and 0.601 without; session 15); 4 configurations x 240 locations
 # (1,908 samples; the first configuration is the rest state, as before) and 200 epochs: seeds 0 / 1 / 2
 # score 0.572 / 0.554 / 0.538 held out (one configuration: 0.585 / 0.561); seed 2 has the best
-# validation error of the three (0.620 against 0.641 / 0.636) and is shipped (session 18)
-TRAIN_duck_sphere := --shared-handles --val-by location --frame translation --loss projected --projection nullspace_stiffness --depth-input --direction-input --lr 0.003 --reach-max 0.04 --epochs 200 --width 128 --seed 2
+# validation error of the three (0.620 against 0.641 / 0.636; session 18); the point's geometry
+# as an input (field/geometry.py): at width 128 seeds 0 / 1 / 2 / 3 score 0.541 / 0.511 / 0.502 /
+# 0.511 (validation 0.592 / 0.581 / 0.575 / 0.594), at width 192 seed 2 scores 0.490 (validation
+# 0.569, the best; session 19)
+TRAIN_duck_sphere := --shared-handles --val-by location --frame translation --loss projected --projection nullspace_stiffness --depth-input --direction-input --geometry-input --lr 0.003 --reach-max 0.04 --epochs 200 --width 192 --seed 2
 GEN_duck_sphere := --scene duck --collider sphere --configurations 4 --locations 240 --rotations 1 --depths 2 --jobs 2
 TRAIN_duck_fingertip := --shared-handles --val-by location
 GEN_duck_fingertip := --scene duck --collider fingertip --configurations 3 --locations 40 --rotations 1 --depths 2

@@ -6,6 +6,7 @@ field:
   sparse: true          # Eq. 4, W(X) = diag(U(X)); false = the dense ablation (Eq. 3)
   depth_input: false    # the press depth as a 4th input (ours; --depth-input)
   direction_input: false  # the contact direction in the field's frame, inputs 5-7 (ours; --direction-input)
+  geometry_input: false   # the point's rest normal, depth and curvature, 5 more inputs (ours; --geometry-input)
 train:
   epochs: 200
   batch_size: 4096      # points per step (nodes + 2 x edge pairs)

@@ -29,6 +29,7 @@ from . import render
 from .config import from_dict, read_yaml
 from .errors import ConfigError, DataError
 from .field.data import NO_CONTACT, SampleSet
+from .field.geometry import node_geometry
 from .field.nullspace import PROJECTED, NullSpaceOutput
 from .geometry import Pose
 from .paths import shown
@@ -98,9 +99,13 @@ class _Field:
     of the collider origin (|z| <= reach, the checkpoint's meta; u = 0 beyond: "points far
     from every collider carry u = 0"), W cast once to the runtime's dtype."""
 
-    def __init__(self, rt, subspace, collider=None, surface_nodes=None, nullspace=None):
+    def __init__(self, rt, subspace, collider=None, surface_nodes=None, nullspace=None,
+                 geometry=None):
         self.rt, self.sub = rt, subspace
+        # the nodes' rows: their weights (and geometry inputs: FieldRuntime.point_rows)
         self.W = sp.csr_matrix(subspace.weights.astype(rt.dtype))
+        if getattr(rt, "geometry_input", False):
+            self.W = rt.point_rows(self.W, geometry)
         self.reach = float(rt.reach) if rt.reach else np.inf
         self.collider, self.surface_nodes = collider, surface_nodes  # the "contact" frame's
         # a projected field's output is taken into the null space of U (nullspace.py)
@@ -129,7 +134,8 @@ class _Field:
 def field_fn(rt, scene, collider: str) -> _Field:
     """The report's evaluation function of FieldRuntime ``rt`` for ``scene`` + ``collider``."""
     ns = NullSpaceOutput.for_scene(scene, rt.projection) if rt.projection in PROJECTED else None
-    return _Field(rt, scene.subspace, scene.colliders[collider], scene.mesh.surface_nodes, ns)
+    return _Field(rt, scene.subspace, scene.colliders[collider], scene.mesh.surface_nodes, ns,
+                  node_geometry(scene.mesh))
 
 
 class _Projection:
@@ -166,7 +172,7 @@ def method_fn(predictor, subspace):
     """Evaluation function of a baselines.py predictor (FieldPredictor, ObjectSpacePCA, ...)."""
     if hasattr(predictor, "rt"):
         return _Field(predictor.rt, subspace, predictor.collider, predictor.surface_nodes,
-                      predictor.nullspace)
+                      predictor.nullspace, getattr(predictor, "geometry", None))
     if predictor.__class__.__name__ == "SubspaceOnly":
         return _Zero(subspace)
     return _Object(predictor, subspace)

@@ -77,6 +77,10 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="also give the field the contact direction in its frame as 3 more "
                         "inputs (FieldConfig.direction_input; needs --depth-input; not with "
                         "the 'contact' frame, where it is constant)")
+    p.add_argument("--geometry-input", action="store_true",
+                   help="also give the field each point's geometry (field/geometry.py: the rest "
+                        "surface's normal, the depth below it and its curvature) as 5 more "
+                        "inputs (FieldConfig.geometry_input)")
     p.add_argument("--lr", type=float, help="peak learning rate (TrainConfig.lr; default: config)")
     p.add_argument("--frame", choices=("auto",) + FRAMES, default="auto",
                    help="the field's frame (auto: the config's frames entry for the scene/"
@@ -152,6 +156,8 @@ def main(argv=None) -> int:
                 raise ConfigError("--direction-input needs --depth-input (the direction "
                                   "follows the depth among the field's inputs)")
             fcfg = dataclasses.replace(fcfg, direction_input=True)
+        if args.geometry_input:
+            fcfg = dataclasses.replace(fcfg, geometry_input=True)
 
         samples = SampleSet(args.data)
         meta = samples.meta

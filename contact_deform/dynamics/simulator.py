@@ -645,31 +645,50 @@ class Simulator:
 
     def _weights_for(self, fld, nodes: bool = False) -> sp.csr_matrix:
         """(k, H) csr render weights (nodes: (n, H) the subspace's node weights) in the field
-        runtime's dtype (cast once, cached)."""
+        runtime's dtype (cast once, cached); for a field with the geometry input, the rows of
+        its ``point_rows``: (k, H + 5), the points' geometry inputs after the weights."""
         dt = np.dtype(getattr(fld, "dtype", np.float64))
-        W = self._W_cast.get((dt, nodes))
+        geo = bool(getattr(fld, "geometry_input", False))
+        W = self._W_cast.get((dt, nodes, geo))
         if W is None:
-            W = self._W_cast[(dt, nodes)] = (self.subspace.weights if nodes else self.W_surf).astype(dt)
+            W = (self.subspace.weights if nodes else self.W_surf).astype(dt)
+            if geo:
+                W = fld.point_rows(W, self._point_geometry(nodes))
+            self._W_cast[(dt, nodes, geo)] = W
         return W
+
+    def _point_geometry(self, nodes: bool) -> np.ndarray:
+        """(n, 5) the geometry inputs (field/geometry.py) of the tet nodes, or (k, 5) of the
+        render vertices at rest (cached)."""
+        key = ("geometry", nodes)
+        G = self._W_cast.get(key)
+        if G is None:
+            from ..field.geometry import PointGeometry, node_geometry
+
+            G = self._W_cast[key] = (node_geometry(self.scene.mesh) if nodes else
+                                     PointGeometry.build(self.scene.mesh).inputs(self.rest_vertices))
+        return G
 
     def _node_weights(self, fld, idx: np.ndarray):
         """The subspace weights of nodes idx in the field runtime's dtype: dense rows (m, H)
         for up to DENSE_WEIGHT_HANDLES handles (W P is then one GEMM: 3x scipy's csr kernel
         at the duck's 29 handles, 15 nonzeros per node), else padded rows (idx (m, L),
-        val (m, L)) where the runtime takes them, else csr rows."""
+        val (m, L)) where the runtime takes them, else csr rows. A field with the geometry
+        input gets its nodes' geometry inputs after the weights (``_weights_for``)."""
         if not getattr(fld, "accepts_padded_weights", False):
             return self._weights_for(fld, nodes=True)[idx]
         dt = np.dtype(getattr(fld, "dtype", np.float64))
+        geo = bool(getattr(fld, "geometry_input", False))
         if self.subspace.n_handles <= DENSE_WEIGHT_HANDLES:
-            Wd = self._W_cast.get(("dense", dt))
+            Wd = self._W_cast.get(("dense", dt, geo))
             if Wd is None:
-                Wd = self._W_cast[("dense", dt)] = np.ascontiguousarray(
-                    self.subspace.weights.toarray(), dt)
+                Wd = self._W_cast[("dense", dt, geo)] = np.ascontiguousarray(
+                    self._weights_for(fld, nodes=True).toarray(), dt)
             return Wd[idx]
-        key = ("padded", dt)
+        key = ("padded", dt, geo)
         Wp = self._W_cast.get(key)
         if Wp is None:
-            Wi, Wv = _padded_rows(self.subspace.weights)
+            Wi, Wv = _padded_rows(self._weights_for(fld, nodes=True))
             Wp = self._W_cast[key] = (Wi, Wv.astype(dt))
         return Wp[0][idx], Wp[1][idx]
 

@@ -22,6 +22,7 @@ from torch import nn
 
 from ..errors import CheckpointError, DataError
 from .checkpoint import check_scene, field_from_blob, read_checkpoint, runtime_from, save_checkpoint
+from .geometry import node_geometry
 from .model import FieldRuntime
 from .nullspace import PROJECTED, NullSpaceOutput
 from .train import TrainConfig, resolve_device, split_groups
@@ -41,11 +42,18 @@ class FieldPredictor:
     """A contact field at all tet nodes of the scene's subspace."""
 
     def __init__(self, runtime: FieldRuntime, subspace, name: str | None = None,
-                 collider=None, surface_nodes=None, nullspace=None):
+                 collider=None, surface_nodes=None, nullspace=None, geometry=None):
         """collider, surface_nodes (the tet mesh's surface node indices): what a "contact"
         frame field's frame is built from (FieldRuntime.field_rotation); nullspace: the
-        scene's NullSpaceOutput, for a field whose output is projected (``rt.projection``)."""
+        scene's NullSpaceOutput, for a field whose output is projected (``rt.projection``);
+        geometry: (n, 5) the nodes' geometry inputs (geometry.node_geometry), for a field
+        with the geometry input."""
         self.rt, self.subspace = runtime, subspace
+        self.geometry = geometry
+        if getattr(runtime, "geometry_input", False) and geometry is None:
+            raise ValueError("a field with the geometry input needs the nodes' geometry "
+                             "(geometry.node_geometry)")
+        self._rows = None  # the nodes' rows for rt.evaluate (FieldRuntime.point_rows)
         self.name = name or ("contact_centric" if runtime.config.sparse else "dense")
         self.collider, self.surface_nodes = collider, surface_nodes
         self.nullspace = nullspace
@@ -59,7 +67,9 @@ class FieldPredictor:
         q, R, t = sample["q"], np.asarray(sample["R"]), np.asarray(sample["t"])
         xs = self.subspace.deform(q)
         surf = xs[self.surface_nodes] if self.rt.needs_surface else None
-        u = self.rt.displacement(xs, self.subspace.weights, self.subspace.frames(q), R, t,
+        if self._rows is None:
+            self._rows = self.rt.point_rows(self.subspace.weights, self.geometry)
+        u = self.rt.displacement(xs, self._rows, self.subspace.frames(q), R, t,
                                  surf, self.collider)
         return self.nullspace.apply(u) if self.rt.projection in PROJECTED else u
 
@@ -207,7 +217,8 @@ def load_predictor(path, scene):
             surf = scene.mesh.surface_nodes
         ns = (NullSpaceOutput.for_scene(scene, rt.projection) if rt.projection in PROJECTED
               else None)
-        return FieldPredictor(rt, scene.subspace, blob["meta"].get("method"), col, surf, ns)
+        geo = node_geometry(scene.mesh) if rt.geometry_input else None
+        return FieldPredictor(rt, scene.subspace, blob["meta"].get("method"), col, surf, ns, geo)
     try:
         c = blob["config"]
         config = ObjectSpaceConfig(int(c["n_components"]), tuple(c["widths"]),

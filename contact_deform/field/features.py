@@ -357,6 +357,16 @@ class Normalisation:
         return dataclasses.replace(self, z_mean=np.concatenate([self.z_mean, m]),
                                    z_std=np.concatenate([self.z_std, sd]))
 
+    def with_geometry(self, geometry: np.ndarray) -> "Normalisation":
+        """This normalisation with the geometry inputs' per-column mean and std (over
+        ``geometry`` (P, 5), one row per training point; std at least 0.05, as the
+        direction's) appended after the inputs it has: FieldConfig.geometry_input."""
+        g = np.asarray(geometry, np.float64).reshape(len(geometry), -1)
+        m = g.mean(axis=0) if len(g) else np.zeros(g.shape[1])
+        sd = np.maximum(g.std(axis=0), 0.05) if len(g) else np.ones(g.shape[1])
+        return dataclasses.replace(self, z_mean=np.concatenate([self.z_mean, m]),
+                                   z_std=np.concatenate([self.z_std, sd]))
+
     def to_dict(self) -> dict:
         return {k: np.asarray(getattr(self, k), np.float64).tolist() for k in
                 ("z_mean", "z_std", "rel_mean", "rel_std", "r_std")}

@@ -28,6 +28,7 @@ from ..errors import ConfigError
 from .features import (CONTACT_MARGIN, FRAMES, UP, Normalisation, contact_frame, field_direction,
                        frame_rotation, press_depth, relative_frames, relative_frames_grad,
                        surface_contact_frame, surface_inputs)
+from .geometry import GEOMETRY_INPUTS
 from .nullspace import PROJECTIONS
 
 FRAME = 1  # subspace handle kind with 12 dofs (point handles: 3); see subspace/base.py
@@ -51,11 +52,25 @@ class FieldConfig:
     # field in the collider or world axes which way the pressed surface faces (constant in
     # the "contact" frame, whose e3 it is). Folded into the bias like the depth.
     direction_input: bool = False
+    # the point's geometry (geometry.py: the rest surface's normal at the point, in the
+    # field's frame, its depth below the rest surface and the surface's curvature there) as
+    # 5 more inputs after the rest: ours, like the depth. Material attributes of the point,
+    # fixed like W(X): the run time takes them as columns after the H weights of W's rows
+    # (FieldRuntime.point_rows) and turns the normal's weights with the frame in ``prepare``.
+    geometry_input: bool = False
 
     @property
     def n_point_inputs(self) -> int:
-        """Inputs of the first layer's point part: [z (3) ; depth (1) ; direction (3)]."""
-        return 3 + int(self.depth_input) + 3 * int(self.direction_input)
+        """Inputs of the first layer's point part: [z (3) ; depth (1) ; direction (3) ;
+        geometry (5)], those the config has."""
+        return (3 + int(self.depth_input) + 3 * int(self.direction_input)
+                + GEOMETRY_INPUTS * int(self.geometry_input))
+
+    @property
+    def geometry_columns(self) -> slice:
+        """The geometry inputs' columns among the point inputs (empty without them)."""
+        g0 = 3 + int(self.depth_input) + 3 * int(self.direction_input)
+        return slice(g0, g0 + GEOMETRY_INPUTS * int(self.geometry_input))
 
     def __post_init__(self) -> None:
         self.widths = tuple(int(w) for w in self.widths)
@@ -77,7 +92,7 @@ class ContactField(nn.Module):
         super().__init__()
         self.config = config
         H, w0 = config.n_handles, config.widths[0]
-        self.z_layer = nn.Linear(config.n_point_inputs, w0)  # [z ; depth ; direction]
+        self.z_layer = nn.Linear(config.n_point_inputs, w0)  # [z ; depth ; direction ; geometry]
         # handle blocks A_h (H, 12, w0): a point's first-layer handle input is
         # sum_h w_h(X) f_h A_h; one handle at a time carries the weight when sparse
         fan = 12.0 if config.sparse else 12.0 * H
@@ -100,7 +115,8 @@ class ContactField(nn.Module):
         if np.asarray(norm.z_mean).shape != (nz,) or np.asarray(norm.z_std).shape != (nz,):
             raise ConfigError(f"normalisation for {np.asarray(norm.z_mean).shape} point inputs, "
                               f"network takes {nz} (depth_input={self.config.depth_input}, "
-                              f"direction_input={self.config.direction_input})")
+                              f"direction_input={self.config.direction_input}, "
+                              f"geometry_input={self.config.geometry_input})")
         for k in ("z_mean", "z_std", "rel_mean", "rel_std", "r_std"):
             t = torch.as_tensor(np.asarray(getattr(norm, k)), dtype=torch.float32)
             if hasattr(self, k):
@@ -210,6 +226,7 @@ class FieldRuntime:
 
     rt.prepare(F (H,3,4) world handle frames, R (3,3), t (3,))    once per frame
     r, drdz = rt.evaluate(z (k,3) collider frame, W (k,H) csr rows, grad=True)
+        (a field with the geometry input: W (k, H + 5), the rows of ``point_rows``)
         r (k,3) collider-frame displacement [m] (u = r @ R.T in world),
         drdz (k,3,3) dr/dz (analytic through the tanh layers)
     g = rt.grad_q(v (k,3), B (3k,D) csr, subspace)   d(sum v.r)/dq incl. the handle features
@@ -264,6 +281,11 @@ class FieldRuntime:
         self._Wz = Wzn[:3].astype(dtype)  # (3, w0) acts on raw z
         self._wd = Wzn[3].astype(dtype) if self.config.depth_input else None  # on the depth
         self._we = Wzn[4:7] if self.config.direction_input else None  # (3, w0) on the direction
+        # (5, w0) on the geometry inputs [n ; phi ; kappa] (geometry.py), float64: ``prepare``
+        # turns the normal's rows with the frame; W's rows carry the inputs after the weights
+        self._Wg = Wzn[self.config.geometry_columns] if self.geometry_input else None
+        self._Pg = None  # this frame's geometry rows (``prepare``)
+        self._n_cols = self.config.n_handles + (GEOMETRY_INPUTS if self.geometry_input else 0)
         self.direction = None  # the direction of the last ``prepare`` (field frame)
         self._b1 = (b1 - (Wz / nrm.z_std) @ nrm.z_mean).astype(dtype)
         self._b1f = self._b1  # this frame's bias (+ the depth's part: ``prepare``)
@@ -298,6 +320,29 @@ class FieldRuntime:
     def direction_input(self) -> bool:
         """Whether ``prepare`` needs the contact direction (``surface_inputs``)."""
         return bool(self.config.direction_input)
+
+    @property
+    def geometry_input(self) -> bool:
+        """Whether W's rows carry the points' geometry inputs (``point_rows``)."""
+        return bool(getattr(self.config, "geometry_input", False))
+
+    def point_rows(self, W, geometry=None):
+        """The rows ``evaluate`` takes for points of subspace weights W (k, H), csr or
+        dense: W itself, or for a field with the geometry input [W | geometry], geometry
+        (k, 5) the points' inputs (geometry.PointGeometry.inputs; required then), in W's
+        kind and this runtime's dtype."""
+        if not self.geometry_input:
+            return W
+        if geometry is None:
+            raise ValueError("this field takes the points' geometry as input (geometry.py): "
+                             "point_rows needs it")
+        G = np.asarray(geometry, np.float64)
+        if G.shape != (W.shape[0], GEOMETRY_INPUTS) or W.shape[1] != self.n_handles:
+            raise ValueError(f"point_rows: W {W.shape} and geometry {G.shape} must be (k, "
+                             f"{self.n_handles}) and (k, {GEOMETRY_INPUTS})")
+        if sp.issparse(W):
+            return sp.hstack([sp.csr_matrix(W), sp.csr_matrix(G)], format="csr").astype(self.dtype)
+        return np.ascontiguousarray(np.hstack([np.asarray(W), G]), self.dtype)
 
     @property
     def needs_surface(self) -> bool:
@@ -372,6 +417,11 @@ class FieldRuntime:
         P = np.einsum("hf,hfw->hw", fn, self._A)
         if not self.config.sparse:  # dense ablation: the same sum for every point
             P = P.sum(axis=0, keepdims=True)
+        if self.geometry_input:
+            # the normal enters in the field's frame, n R_f: n R_f Wg_n = n (R_f Wg_n)
+            self._Pg = np.vstack([R @ self._Wg[:3], self._Wg[3:]]).astype(self.dtype)
+            if self.config.sparse:  # rows H.. of P meet the geometry columns of W's rows
+                P = np.vstack([P, self._Pg])
         self._P = P.astype(self.dtype)
         self._Pz = np.vstack([self._P, np.zeros((1, P.shape[1]), self.dtype)])  # + padding row
         self._R, self._t = R, t
@@ -400,6 +450,9 @@ class FieldRuntime:
             a += W @ self._P  # sum_h w_h(X) A_h f_h: nnz(w(X)) x width per point
         else:
             a = z @ self._Wz + self._b1f + self._P
+            if self.geometry_input:  # the dense ablation: only W's geometry columns count
+                G = _as_csr(W, self._n_cols)[:, self.n_handles:]
+                a += (G.toarray() if sp.issparse(G) else np.asarray(G)).astype(self.dtype) @ self._Pg
         h = np.tanh(a, out=a)
         hs = [h]
         for Wl, bl in self._hidden:
@@ -462,7 +515,8 @@ class FieldRuntime:
             g = (g @ Wl.T) * (1.0 - hp ** 2)
         gz = g @ self._Wz.T
         if self.config.sparse:
-            gP = np.asarray(_as_csr(self._cache.W, self.n_handles).T @ g)  # (H, w0)
+            # (H, w0); the geometry columns (rows H.. of W^T g) do not depend on F
+            gP = np.asarray(_as_csr(self._cache.W, self._n_cols).T @ g)[:self.n_handles]
         else:
             gP = np.broadcast_to(g.sum(axis=0), (self.n_handles, g.shape[1]))
         gfn = np.einsum("hfw,hw->hf", self._A, gP)
@@ -496,7 +550,7 @@ class FieldRuntime:
         Kq = full[dof_h, dof_l]  # (D, w0)
         JF = (J1 @ Kq.T).transpose(1, 0, 2)  # (k, 3, D)
         if self.config.sparse:
-            W = _as_csr(self._cache.W, self.n_handles)
+            W = _as_csr(self._cache.W, self._n_cols)
             Wd = W.toarray() if sp.issparse(W) else np.asarray(W)
             JF *= Wd[:, dof_h][:, None, :]
         return Jz + JF

@@ -23,6 +23,7 @@ from ..geometry import Pose
 from .features import (CONTACT_CUTOFF, CONTACT_MARGIN, FRAMES, UP, Normalisation,
                        contact_direction, contact_direction_or_nearest, contact_frame,
                        frame_rotation, relative_frames)
+from .geometry import GEOMETRY_INPUTS, node_geometry
 from .model import ContactField, FieldConfig
 from .nullspace import PROJECTED
 
@@ -146,6 +147,7 @@ class FieldData:
     # (S, 3) contact direction in each sample's field frame (features.field_direction; nan:
     # no collider)
     direction: np.ndarray | None = None
+    geometry: bool = False  # the points' inputs end with their 5 geometry inputs (geometry.py)
 
 
 def with_depth_input(data: FieldData) -> FieldData:
@@ -173,17 +175,40 @@ def with_direction_input(data: FieldData) -> FieldData:
     return data
 
 
+def with_geometry_input(data: FieldData, mesh) -> FieldData:
+    """``data`` with each point's inputs extended by its node's geometry inputs
+    (geometry.node_geometry: the rest normal in the sample's field frame, the depth below
+    the surface and the curvature), after
+    the depth and direction where those are: the input of a field with
+    FieldConfig.geometry_input. The points of ``build_data`` are tet nodes."""
+    if data.geometry:
+        raise DataError("with_geometry_input: the points carry the geometry inputs already")
+    G = node_geometry(mesh)
+    for p in (data.nodes, data.edges_a, data.edges_b):
+        g = G[p.node]
+        if data.frames is not None:  # the normal in each sample's field frame, n R_f
+            g[:, :3] = np.einsum("pi,pij->pj", g[:, :3], data.frames[p.sid])
+        p.z = np.hstack([p.z, g])
+    data.geometry = True
+    return data
+
+
 def fit_normalisation(data: FieldData, mask_s: np.ndarray, kinds=None) -> Normalisation:
     """Normalisation.fit on the samples ``mask_s`` (S,) bool; with the depth's statistics
     appended where the points carry it (``with_depth_input``), and the direction's after it
     (``with_direction_input``)."""
     m = mask_s[data.nodes.sid]
     z = data.nodes.z[m]
+    g = z[:, z.shape[1] - GEOMETRY_INPUTS:] if data.geometry else None
+    if data.geometry:
+        z = z[:, :z.shape[1] - GEOMETRY_INPUTS]
     norm = Normalisation.fit(z[:, :3], data.rel[mask_s], data.nodes.r[m], kinds)
     if z.shape[1] >= 4:
         norm = norm.with_depth(z[:, 3])
     if z.shape[1] == 7:
         norm = norm.with_direction(z[:, 4:7])
+    if g is not None:
+        norm = norm.with_geometry(g)
     return norm
 
 
@@ -507,6 +532,8 @@ def train_field(samples, mesh, subspace, field_config: FieldConfig, cfg: TrainCo
         with_depth_input(data)
     if field_config.direction_input:
         with_direction_input(data)
+    if field_config.geometry_input:
+        with_geometry_input(data, mesh)
     val_s = split_groups(data.groups, cfg.val_fraction, cfg.seed)
     tr_s = ~val_s
     norm = fit_normalisation(data, tr_s, subspace.kinds if cfg.shared_handles else None)
