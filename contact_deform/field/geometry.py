@@ -30,22 +30,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .sampling import vertex_normals
+
 # [n (3) ; phi (1) ; kappa (1)]: the columns FieldConfig.geometry_input adds to a point's inputs
 GEOMETRY_INPUTS = 5
-NORMAL_COLUMNS = slice(0, 3)
-
-
-def vertex_normals(x: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(n, 3) area-weighted unit vertex normals of the triangles ``faces`` over nodes ``x``
-    (outward for outward-oriented faces; zero at nodes no face uses)."""
-    x = np.asarray(x, np.float64)
-    f = np.asarray(faces, np.int64)
-    fn = np.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]])  # 2 area n per face
-    vn = np.zeros_like(x)
-    for i in range(3):
-        np.add.at(vn, f[:, i], fn)
-    nr = np.linalg.norm(vn, axis=1, keepdims=True)
-    return vn / np.where(nr > 0, nr, 1.0)
 
 
 def umbrella_curvature(x: np.ndarray, faces: np.ndarray, normals: np.ndarray) -> np.ndarray:
