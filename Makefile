@@ -29,7 +29,8 @@ demo: $(STAMP)
 	$(PY) -m contact_deform.demo --out demo_out
 
 # The shipped fields (contact_deform/models/<scene>_<collider>.pt), from scratch: FEM samples
-# into data/full/ (resumable), then training. About 3 h on one core (measured, shared machine). Each .pt has its
+# into data/full/ (resumable), then training. About 3.5 h (measured, shared machine; one core, two
+# for the generations with --jobs 2). Each .pt has its
 # commands beside it (.cmd.txt). GEN_<name> are the generator flags each model was made with.
 # jelly + sphere: one rotation (a sphere has no orientation in its contact frame), 192 locations
 # (held out 0.438; 48 locations x 2 rotations: 0.520 on the same held-out set; twice these
@@ -53,8 +54,14 @@ GEN_jelly_star := --scene jelly --collider star --configurations 5 --locations 1
 # 0.569, the best; session 19)
 TRAIN_duck_sphere := --shared-handles --val-by location --frame translation --loss projected --projection nullspace_stiffness --depth-input --direction-input --geometry-input --lr 0.003 --reach-max 0.04 --epochs 200 --width 192 --seed 2
 GEN_duck_sphere := --scene duck --collider sphere --configurations 4 --locations 240 --rotations 1 --depths 2 --jobs 2
-TRAIN_duck_fingertip := --shared-handles --val-by location
-GEN_duck_fingertip := --scene duck --collider fingertip --configurations 3 --locations 40 --rotations 1 --depths 2
+# duck + fingertip: the capsule's orientation matters, so 4 rotations at each of 240 locations on
+# one configuration (1,920 samples, 36 min of FEM on two jobs), the duck + sphere's inputs and
+# projector, and a reach of 60 mm: the capsule's tip is 28 mm from its origin, and 40 mm leaves
+# 0.24 of the targets' norm beyond the field (60 mm: 0.11). Held out 0.884 (reach 40 mm: 0.915;
+# 3 layers: 0.926, validation 0.824 against 0.840; the earlier 3 x 40 x 1 rotation field: 0.968;
+# docs/STATUS.md, session 20)
+TRAIN_duck_fingertip := --shared-handles --val-by location --loss projected --projection nullspace_stiffness --depth-input --direction-input --geometry-input --lr 0.003 --epochs 200 --width 192 --seed 2 --reach-max 0.06
+GEN_duck_fingertip := --scene duck --collider fingertip --configurations 1 --locations 240 --rotations 4 --depths 2 --jobs 2
 TRAIN_hand_cube := --outlier-ratio 3
 GEN_hand_cube := --scene hand --collider cube --configurations 1 --locations 40 --rotations 2 --depths 3
 TRAIN_hand_sphere := --outlier-ratio 3 --reach-max 0.04
