@@ -57,10 +57,10 @@ GEN_duck_sphere := --scene duck --collider sphere --configurations 4 --locations
 # duck + fingertip: the capsule's orientation matters, so 4 rotations at each of 240 locations on
 # one configuration (1,920 samples, 36 min of FEM on two jobs), the duck + sphere's inputs and
 # projector, and a reach of 60 mm: the capsule's tip is 28 mm from its origin, and 40 mm leaves
-# 0.24 of the targets' norm beyond the field (60 mm: 0.11). Held out 0.884 (reach 40 mm: 0.915;
-# 3 layers: 0.926, validation 0.824 against 0.840; the earlier 3 x 40 x 1 rotation field: 0.968;
-# docs/STATUS.md, session 20)
-TRAIN_duck_fingertip := --shared-handles --val-by location --loss projected --projection nullspace_stiffness --depth-input --direction-input --geometry-input --lr 0.003 --epochs 200 --width 192 --seed 2 --reach-max 0.06
+# 0.24 of the targets' norm beyond the field (60 mm: 0.11); 3 hidden layers, the best validation
+# error (0.824; 2 layers: 0.840, 2 layers at 40 mm: 0.831). Held out 0.815 (2 layers 0.881,
+# at 40 mm 0.869; the earlier 3 x 40 x 1 rotation field: 0.998; docs/STATUS.md, session 20)
+TRAIN_duck_fingertip := --shared-handles --val-by location --loss projected --projection nullspace_stiffness --depth-input --direction-input --geometry-input --lr 0.003 --epochs 200 --width 192 --layers 3 --seed 2 --reach-max 0.06
 GEN_duck_fingertip := --scene duck --collider fingertip --configurations 1 --locations 240 --rotations 4 --depths 2 --jobs 2
 TRAIN_hand_cube := --outlier-ratio 3
 GEN_hand_cube := --scene hand --collider cube --configurations 1 --locations 40 --rotations 2 --depths 3
