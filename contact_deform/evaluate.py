@@ -134,8 +134,9 @@ class _Field:
 def field_fn(rt, scene, collider: str) -> _Field:
     """The report's evaluation function of FieldRuntime ``rt`` for ``scene`` + ``collider``."""
     ns = NullSpaceOutput.for_scene(scene, rt.projection) if rt.projection in PROJECTED else None
+    geo = node_geometry(scene.mesh) if getattr(rt, "geometry_input", False) else None
     return _Field(rt, scene.subspace, scene.colliders[collider], scene.mesh.surface_nodes, ns,
-                  node_geometry(scene.mesh))
+                  geo)
 
 
 class _Projection:

@@ -351,19 +351,18 @@ class Normalisation:
         training point; std at least 0.05) appended: inputs 5 to 7 (FieldConfig.direction_input)."""
         if np.asarray(self.z_mean).shape != (4,):
             raise ValueError("with_direction: append the depth's statistics first (with_depth)")
-        e = np.asarray(direction, np.float64).reshape(-1, 3)
-        m = e.mean(axis=0) if len(e) else np.zeros(3)
-        sd = np.maximum(e.std(axis=0), 0.05) if len(e) else np.ones(3)
-        return dataclasses.replace(self, z_mean=np.concatenate([self.z_mean, m]),
-                                   z_std=np.concatenate([self.z_std, sd]))
+        return self._with_columns(np.asarray(direction, np.float64).reshape(-1, 3))
 
     def with_geometry(self, geometry: np.ndarray) -> "Normalisation":
         """This normalisation with the geometry inputs' per-column mean and std (over
         ``geometry`` (P, 5), one row per training point; std at least 0.05, as the
         direction's) appended after the inputs it has: FieldConfig.geometry_input."""
-        g = np.asarray(geometry, np.float64).reshape(len(geometry), -1)
-        m = g.mean(axis=0) if len(g) else np.zeros(g.shape[1])
-        sd = np.maximum(g.std(axis=0), 0.05) if len(g) else np.ones(g.shape[1])
+        return self._with_columns(np.asarray(geometry, np.float64).reshape(len(geometry), -1))
+
+    def _with_columns(self, c: np.ndarray) -> "Normalisation":
+        """The per-column mean and std (at least 0.05) of c (P, k) appended to z's."""
+        m = c.mean(axis=0) if len(c) else np.zeros(c.shape[1])
+        sd = np.maximum(c.std(axis=0), 0.05) if len(c) else np.ones(c.shape[1])
         return dataclasses.replace(self, z_mean=np.concatenate([self.z_mean, m]),
                                    z_std=np.concatenate([self.z_std, sd]))
 
