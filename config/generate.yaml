@@ -14,6 +14,7 @@ defaults:
   region_box: null            # [[x0,y0,z0],[x1,y1,z1]] rest frame [m]: contact only inside
   normal_smoothing: 2
   press_step: null            # [m] reach each depth by a press in steps of at most this (null: one step)
+  refine_radius: null         # [m] solve on the mesh refined once this close to the contact (null: not refined)
   skip_configurations: 0      # held-out sets: skip the training set's furthest-point picks
   skip_locations: 0
   skip_rotations: 0

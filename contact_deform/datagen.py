@@ -78,11 +78,22 @@ class GenerateSettings:
     # shipped sets, 7% (jelly), 12% (duck + sphere) and 58% (hand + cube) of the samples
     # move when pressed (docs/STATUS.md, session 9).
     press_step: float | None = None
+    # The ground truth resolved at the contact: each task solved on the simulation mesh
+    # refined once (1:8) in the tets within this distance [m] of its contact node, the
+    # others kept (hanging nodes; fem/refine.py LocalRefinedSolver), read at the simulation
+    # nodes, with the null-space constraint U^T d = 0 there. None: the simulation mesh.
+    # Where a collider's contact patch spans a tet or two (the duck's 8 mm fingertip on
+    # its 8.5 mm surface edges) the simulation mesh's answer is far from converged
+    # (docs/STATUS.md, sessions 17 and 21).
+    refine_radius: float | None = None
 
     def __post_init__(self) -> None:
         if self.press_step is not None and not float(self.press_step) > 0:
             raise ConfigError(f"GenerateSettings.press_step: expected a depth > 0 [m] or null, "
                               f"found {self.press_step!r}")
+        if self.refine_radius is not None and not float(self.refine_radius) > 0:
+            raise ConfigError(f"GenerateSettings.refine_radius: expected a distance > 0 [m] or "
+                              f"null, found {self.refine_radius!r}")
 
 
 def _merge(base: dict, over: dict) -> dict:
@@ -114,8 +125,9 @@ def solver_settings(settings: GenerateSettings):
 def _request(scene, collider_name: str, settings: GenerateSettings) -> dict:
     s = to_dict(settings)
     s.pop("jobs")
-    if s.get("press_step") is None:
-        s.pop("press_step", None)  # plans made before the setting existed still resume
+    for k in ("press_step", "refine_radius"):
+        if s.get(k) is None:
+            s.pop(k, None)  # plans made before the setting existed still resume
     return {"scene": scene.name, "variant": scene.variant, "collider": collider_name,
             "scene_digest": scene.digest(), "settings": s}
 
@@ -226,8 +238,10 @@ _STATE: dict[str, Any] = {}
 
 
 def _init_worker(scene_name: str, variant: str, collider_name: str, solver_dict: dict,
-                 out: str, subtract_free: bool = False, press_step: float | None = None) -> None:
-    """Per process: build the scene and the solver once."""
+                 out: str, subtract_free: bool = False, press_step: float | None = None,
+                 refine_radius: float | None = None) -> None:
+    """Per process: build the scene and the solver once (with ``refine_radius``, the
+    solver is built per task, around its contact node: ``task_solver``)."""
     from .fem.solver import NullSpaceSolver, SolverSettings
     from .scenes import build_scene
 
@@ -235,8 +249,25 @@ def _init_worker(scene_name: str, variant: str, collider_name: str, solver_dict:
     settings = from_dict(SolverSettings, dict(solver_dict), "generate.solver")
     _STATE.update(scene=scene, collider=scene.colliders[collider_name], out=Path(out),
                   subtract_free=bool(subtract_free), free={}, press_step=press_step,
+                  refine_radius=refine_radius, solver_settings=settings,
                   solver=NullSpaceSolver(scene.mesh, scene.material, scene.subspace.basis,
                                          scene.fixed_nodes, settings))
+
+
+def task_solver(scene, contact_node: int, refine_radius: float | None, settings):
+    """The solver for one task: the scene's simulation mesh (None), or that mesh refined
+    once within ``refine_radius`` of the contact node's rest position
+    (``GenerateSettings.refine_radius``)."""
+    from .fem.refine import LocalRefinedSolver, tets_near
+    from .fem.solver import NullSpaceSolver
+
+    if refine_radius is None:
+        return NullSpaceSolver(scene.mesh, scene.material, scene.subspace.basis,
+                               scene.fixed_nodes, settings)
+    return LocalRefinedSolver(scene.mesh, scene.material, scene.subspace.basis,
+                              scene.fixed_nodes,
+                              tets_near(scene.mesh, scene.mesh.nodes[[int(contact_node)]],
+                                        float(refine_radius)), settings)
 
 
 def _fresh_preconditioner(solver) -> None:
@@ -265,6 +296,20 @@ def _free_relaxation(config_index: int, q: np.ndarray, xs: np.ndarray) -> np.nda
                                f"converge (residual {res.residual:.3g})")
         cache[config_index] = res.d
     return cache[config_index]
+
+
+def _task_free_relaxation(solver, q: np.ndarray, xs: np.ndarray) -> np.ndarray:
+    """(n_all, 3) the no-contact relaxation on a task's refined mesh (its own mesh, so
+    not cached per configuration)."""
+    from .fem.solver import far_pose
+
+    if np.allclose(q, _STATE["scene"].subspace.rest_state(), rtol=0.0, atol=1e-12):
+        return np.zeros((solver.local.mesh.n_nodes, 3))
+    res = solver.free_relaxation(xs, _STATE["collider"])
+    if not (np.all(np.isfinite(res.d)) and res.converged):
+        raise RuntimeError(f"no-contact relaxation on the refined mesh did not converge "
+                           f"(residual {res.residual:.3g})")
+    return res.d
 
 
 def press_path(R: np.ndarray, t_end, normal, depth_end: float, depth_start: float,
@@ -296,20 +341,26 @@ def _solve_task(job: dict, report=None) -> list[dict]:
     from .geometry import Pose
 
     scene, collider, solver, out = (_STATE[k] for k in ("scene", "collider", "solver", "out"))
+    radius = _STATE.get("refine_radius")
+    if radius is not None:  # the mesh refined around this task's contact node
+        solver = task_solver(scene, job["contact_node"], radius, _STATE["solver_settings"])
     _fresh_preconditioner(solver)
     q = np.asarray(job["q"])
     R = np.asarray(job["R"]).reshape(3, 3)
     xs = scene.subspace.deform(q)
     d = None if job["d0"] is None else np.asarray(job["d0"])
+    if d is not None and radius is not None:
+        d = solver.lift(d)  # a stored (simulation-node) warm start, on every refined node
     # the depth that the warm start d was solved at (0: first touch)
     d_depth = 0.0 if d is None else float(job["depths"][job["m0"] - 1])
     recs: list[dict] = []
     emit = recs.append if report is None else (lambda rec: report([rec]))
-    d_free = np.zeros_like(xs)
+    d_free = np.zeros_like(xs) if radius is None else np.zeros((solver.local.mesh.n_nodes, 3))
     if _STATE.get("subtract_free"):
         _fresh_preconditioner(solver)
         try:
-            d_free = _free_relaxation(int(job["config_index"]), q, xs)
+            d_free = (_free_relaxation(int(job["config_index"]), q, xs) if radius is None
+                      else _task_free_relaxation(solver, q, xs))
         except Exception as e:  # noqa: BLE001 - every sample of the task is recorded failed
             for m in job["pending"]:
                 emit({"index": job["samples"][m], "task": job["task"],
@@ -318,6 +369,7 @@ def _solve_task(job: dict, report=None) -> list[dict]:
             return recs
         _fresh_preconditioner(solver)
         d = d_free if d is None else d + d_free  # stored warm starts are contact-only
+    n_sim = scene.mesh.n_nodes  # a refined mesh's first nodes are the simulation nodes
     for m in range(job["m0"], job["m_end"]):
         idx = job["samples"][m]
         pose = Pose(R, job["translations"][m])
@@ -343,8 +395,9 @@ def _solve_task(job: dict, report=None) -> list[dict]:
                          rotation_index=job["rotation_index"],
                          location_index=job["location_index"],
                          task=job["task"], candidate_index=job["candidate_index"],
-                         r=(res.d - d_free) @ R,  # r_i = R^T (d_i - d_free,i), collider frame
-                         r_free=(d_free @ R).astype(np.float32),
+                         # r_i = R^T (d_i - d_free,i), collider frame, at the simulation nodes
+                         r=(res.d - d_free)[:n_sim] @ R,
+                         r_free=(d_free[:n_sim] @ R).astype(np.float32),
                          converged=bool(res.converged), iterations=int(res.iterations),
                          residual=float(res.residual), seconds=float(res.seconds),
                          force=res.force, max_penetration=float(res.max_penetration),
@@ -509,7 +562,7 @@ def _generate(scene, collider_name, out, settings, limit, retry_failed, progress
         bar.update(len(recs))
 
     init = (scene.name, scene.variant, collider_name, dict(settings.solver), str(out),
-            settings.subtract_free, settings.press_step)
+            settings.subtract_free, settings.press_step, settings.refine_radius)
     try:
         if settings.jobs <= 1 or len(jobs) <= 1:
             _init_worker(*init)

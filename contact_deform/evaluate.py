@@ -466,32 +466,40 @@ def fem_inprocess(inp: Inputs, k: int) -> dict | None:
     the generator starts every task) with the generator's solver settings, pressed from
     first touch in the held-out set's load steps if it was pressed (``heldout_press_step``;
     its plan gives the press direction), and how far the re-solve lands from the stored
-    target (max |d - R r| / max |R r|)."""
+    target (max |d - R r| / max |R r|). A set generated with ``refine_radius`` is solved
+    as it was made, on the mesh refined around each sample's contact node
+    (``datagen.task_solver``), and compared at the simulation nodes."""
     if k <= 0:
         return None
-    from .fem.solver import NullSpaceSolver
+    from .datagen import task_solver
     from .heldout import (cold_press, load_steps, set_solver_settings, stored_displacement,
                           task_normals)
 
     scene = inp.scene
     meta = SampleSet(inp.heldout_dir).meta
     settings = set_solver_settings(meta, "heldout meta.solver")
-    solver = NullSpaceSolver(scene.mesh, scene.material, scene.subspace.basis,
-                             scene.fixed_nodes, settings)
+    radius = meta.get("sampling", {}).get("refine_radius")
+    solver = task_solver(scene, 0, None, settings) if radius is None else None
     col = scene.colliders[inp.collider]
     step = heldout_press_step(meta)
     normals = task_normals(inp.heldout_dir, meta)
+    n = scene.mesh.n_nodes
     ms, dev, steps = [], [], []
     for s in inp.heldout[:k]:
         load, d0 = cold_press(s, normals, step)
+        sol = solver if radius is None else task_solver(scene, int(s["contact_node"]), radius,
+                                                        settings)
         t0 = time.perf_counter()
-        res = solver.solve(scene.subspace.deform(s["q"]), col, load, d0)
+        res = sol.solve(scene.subspace.deform(s["q"]), col, load, d0)
         ms.append((time.perf_counter() - t0) * 1e3)
         steps.append(load_steps(load))
         gt = stored_displacement(s)
-        dev.append(float(np.abs(res.d - gt).max() / max(np.abs(gt).max(), 1e-300)))
-    return {"ms_per_eval_cold": float(np.median(ms)), "samples": len(ms),
-            "load_steps": steps, "max_relative_deviation_from_stored": float(max(dev))}
+        dev.append(float(np.abs(res.d[:n] - gt).max() / max(np.abs(gt).max(), 1e-300)))
+    out = {"ms_per_eval_cold": float(np.median(ms)), "samples": len(ms),
+           "load_steps": steps, "max_relative_deviation_from_stored": float(max(dev))}
+    if radius is not None:
+        out["refine_radius"] = float(radius)
+    return out
 
 
 def refined_ground_truth(inp: Inputs, fns: dict, es: EvalSettings, log=print) -> dict | None:

@@ -358,3 +358,64 @@ def test_a_deep_one_step_press_settles_where_no_press_goes():
     assert np.linalg.norm(coarse.d - fine.d) <= 1e-4 * scale
     assert np.linalg.norm(one.d - fine.d) >= 0.5 * scale  # measured: 1.40
     assert one.energy < fine.energy  # energy alone cannot pick the pressed state
+
+
+def test_refined_samples_are_the_local_refinement_solve_at_the_simulation_nodes(tmp_path):
+    """With refine_radius, each task is solved on the mesh refined around its contact node
+    (a deformed configuration relaxed on that mesh first); the stored target is that
+    solution at the simulation nodes, in their null space; a resumed run redoes nothing;
+    the setting is refused below zero and absent from plans made without it."""
+    from contact_deform.config import from_dict
+    from contact_deform.fem.refine import LocalRefinedSolver, tets_near
+    from contact_deform.fem.solver import SolverSettings
+
+    out = tmp_path / "refined"
+    settings = _settings(configurations=2, locations=1, refine_radius=0.02)
+    summary = _run(out, settings=settings)
+    assert summary["ok"] == 4 and summary["failed"] == 0
+    s = SampleSet(out)
+    assert s.meta["sampling"]["refine_radius"] == 0.02
+    scene = build_scene("jelly", "small")
+    col = scene.colliders[COLLIDER]
+    st = from_dict(SolverSettings, dict(s.meta["solver"]))
+    plan = json.loads((out / "plan.json").read_text())
+    U = scene.subspace.basis
+    Ua = np.asarray(U.toarray() if hasattr(U, "toarray") else U)
+    deformed = 0
+    for task in plan["tasks"]:
+        node = int(task["contact_node"])
+        ls = LocalRefinedSolver(scene.mesh, scene.material, U, scene.fixed_nodes,
+                                tets_near(scene.mesh, scene.mesh.nodes[[node]], 0.02), st)
+        assert ls.local.mesh.n_nodes > scene.mesh.n_nodes
+        q = np.asarray(plan["configurations"][task["config_index"]])
+        xs = scene.subspace.deform(q)
+        rest = np.allclose(q, scene.subspace.rest_state(), atol=1e-12)
+        d_free = np.zeros((ls.local.mesh.n_nodes, 3)) if rest else \
+            ls.free_relaxation(xs, col).d
+        deformed += not rest
+        d = None if rest else d_free
+        for m, idx in enumerate(task["samples"]):
+            R = np.asarray(plan["rotations"][task["rotation_index"]])
+            pose = datagen.press_path(R, task["translations"][m], task["normal"],
+                                      task["depths"][m], 0.0, None)[0]
+            res = ls.solve(xs, col, pose, d)
+            d = res.d
+            z = s.load(idx)
+            want = (res.d - d_free)[:scene.mesh.n_nodes] @ z["R"]
+            np.testing.assert_allclose(z["r"], want, atol=1e-6 * np.abs(want).max())
+            dz = z["r"].astype(np.float64) @ z["R"].T
+            assert np.linalg.norm(Ua.T @ dz.ravel()) <= 1e-5 * np.linalg.norm(Ua) * np.linalg.norm(dz)
+    assert deformed == 1
+    # solved again cold as the set was made (contact-deform-fem --data): on refined meshes
+    from contact_deform.cli import fem as fem_cli
+
+    js = tmp_path / "again.json"
+    assert fem_cli.main(["--data", str(out), "--index", "0", "2", "--out", str(js)]) == 0
+    rep = json.loads(js.read_text())
+    assert rep["refine_radius"] == 0.02
+    assert all(r["difference_from_stored"] < 1e-4 for r in rep["samples"]), rep["samples"]
+    again = _run(out, settings=settings)
+    assert again["to_solve"] == 0 and again["already_done"] == 4
+    with pytest.raises(ConfigError, match="refine_radius"):
+        datagen.load_settings("jelly", "small", {"refine_radius": 0.0})
+    assert "refine_radius" not in datagen._request(scene, COLLIDER, _settings())["settings"]

@@ -13,9 +13,11 @@ from contact_deform.errors import MeshError
 from contact_deform.fem.contact import surface_areas
 from contact_deform.fem.elastic import ElasticModel
 from contact_deform.fem.material import Material
-from contact_deform.fem.refine import (RefinedProblem, RefinedSolver, refine_tets,
-                                       refined_fixed_nodes, relative_difference)
-from contact_deform.fem.solver import NullSpaceSolver, SolverSettings
+from contact_deform.fem.refine import (LocalRefinedSolver, RefinedProblem, RefinedSolver,
+                                       refine_local, refine_tets, refined_fixed_nodes,
+                                       relative_difference, tets_near)
+from contact_deform.fem.solver import (NullSpaceSolver, SolverSettings, TiedContactProblem,
+                                       TiedNullSpaceSolver, free_dof_mask)
 from contact_deform.geometry import Pose
 from contact_deform.mesh import TetMesh, box_tet_mesh
 from contact_deform.subspace.base import POINT, LinearSubspace
@@ -126,6 +128,110 @@ def test_nullspace_contact_converges_under_refinement():
     f = np.array([np.linalg.norm(s.force) for s in sols])
     assert np.all(np.abs(f - f[2]) < 0.05 * f[2]), f
     assert relative_difference(d[2], d[2]) == 0.0
+
+
+def test_local_refinement_is_exact_in_volume_and_area_and_ties_the_hanging_nodes():
+    """Only the tets near a point are split; the kept tets' edges carry hanging midpoints
+    (the mean of the edge's ends), the boundary is the true one (the simulation mesh's,
+    the refined tets' faces split in four), and an affine map of the independent nodes is
+    affine at every node, with the simulation mesh's elastic energy."""
+    rng = np.random.default_rng(6)
+    coarse = _jittered_box(rng, (4, 3, 2))
+    mask = tets_near(coarse, [[0.5, 0.4, 0.6]], 0.3)
+    assert 0 < mask.sum() < len(mask)
+    lr = refine_local(coarse, mask)
+    n = coarse.n_nodes
+    np.testing.assert_array_equal(lr.mesh.nodes[:n], coarse.nodes)
+    assert len(lr.mesh.tets) == (~mask).sum() + 8 * mask.sum()
+    np.testing.assert_allclose(lr.mesh.volumes.sum(), coarse.volumes.sum(), rtol=1e-12)
+    np.testing.assert_allclose(surface_areas(lr.mesh.nodes, lr.mesh.faces).sum(),
+                               surface_areas(coarse.nodes, coarse.faces).sum(), rtol=1e-12)
+    # outward: the divergence theorem gives the volume from the boundary triangles
+    a, b, c = (lr.mesh.nodes[lr.mesh.faces[:, i]] for i in range(3))
+    np.testing.assert_allclose(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0,
+                               coarse.volumes.sum(), rtol=1e-12)
+    assert len(lr.hanging) > 0
+    assert len(lr.independent) + len(lr.hanging) == lr.mesh.n_nodes
+    # every hanging node lies on an edge of a kept tet
+    kept_edges = {tuple(e) for e in np.sort(coarse.tets[~mask][:, [[0, 1], [0, 2], [0, 3],
+                                                                     [1, 2], [1, 3], [2, 3]]]
+                                            .reshape(-1, 2), axis=1).tolist()}
+    par = [tuple(sorted(np.flatnonzero(lr.P[h].toarray().ravel()).tolist())) for h in lr.hanging]
+    assert all(p in kept_edges for p in par)
+    A = np.eye(3) + 0.2 * rng.standard_normal((3, 3))
+    t = rng.standard_normal(3)
+    x_all = lr.T @ (lr.mesh.nodes[lr.independent] @ A.T + t)
+    np.testing.assert_allclose(x_all, lr.mesh.nodes @ A.T + t, atol=1e-13)
+    np.testing.assert_allclose(ElasticModel(lr.mesh, MAT).energy(x_all),
+                               ElasticModel(coarse, MAT).energy(coarse.nodes @ A.T + t), rtol=1e-10)
+    with pytest.raises(MeshError, match="no tet"):
+        refine_local(coarse, np.zeros(len(mask), bool))
+    with pytest.raises(MeshError, match="one entry per tet"):
+        refine_local(coarse, mask[:-1])
+
+
+def test_tied_problem_gradient_and_hessian_match_finite_differences():
+    rng = np.random.default_rng(7)
+    mesh = box_tet_mesh([0, 0, 0], [1.0, 1.0, 0.5], (4, 4, 2))
+    lr = refine_local(mesh, tets_near(mesh, [[0.45, 0.55, 0.5]], 0.3))
+    st = SolverSettings()
+    prob = TiedContactProblem(ElasticModel(lr.mesh, MAT), lr.T,
+                              free_dof_mask(len(lr.independent), None), st)
+    prob.set_contact(lr.mesh.nodes, Sphere(0.3), Pose(np.eye(3), [0.45, 0.55, 0.74]))
+    d = 0.01 * rng.standard_normal(prob.n_free)
+    _, g, A, *_ = prob.evaluate(d)
+    v = rng.standard_normal(prob.n_free)
+    eps = 1e-6
+    fd = (prob.energy(d + eps * v) - prob.energy(d - eps * v)) / (2 * eps)
+    assert abs(fd - g @ v) <= 1e-6 * abs(g @ v)
+    gp = prob.evaluate(d + eps * v)[1]
+    gm = prob.evaluate(d - eps * v)[1]
+    assert np.linalg.norm((gp - gm) / (2 * eps) - A @ v) <= 1e-6 * np.linalg.norm(A @ v)
+
+
+def test_local_refinement_solves_with_the_simulation_null_space():
+    """The sphere press of the test above, refined only near the contact: everywhere refined
+    and tied to the lifted basis it is the global refinement exactly; near the contact with
+    the simulation nodes' constraint, its solution at those nodes is in the simulation
+    mesh's null space (U^T d = 0), keeps the fixed nodes, and lies nearer the everywhere-
+    refined answer (same constraint) than the simulation mesh's own solution does."""
+    rng = np.random.default_rng(5)
+    mesh = box_tet_mesh([0, 0, 0], [1.0, 1.0, 0.5], (4, 4, 2))
+    sub = _subspace(mesh, 6, rng)
+    fixed = np.flatnonzero(mesh.nodes[:, 2] < 1e-9)
+    x_s = sub.deform(sub.rest_state())
+    pose = Pose(np.eye(3), [0.45, 0.55, 0.5 + 0.3 - 0.06])
+    st = SolverSettings(newton_rtol=1e-9)
+    col = Sphere(0.3)
+    n = mesh.n_nodes
+    glob = RefinedSolver(mesh, MAT, sub.basis, fixed, st, 1).solve(x_s, col, pose)
+    lr = refine_local(mesh, np.ones(len(mesh.tets), bool))
+    assert len(lr.hanging) == 0
+    pos = np.full(lr.mesh.n_nodes, -1)
+    pos[lr.independent] = np.arange(len(lr.independent))
+    ind3 = (3 * lr.independent[:, None] + np.arange(3)).ravel()
+    C = sp.csr_matrix(sp.kron(lr.P, sp.identity(3)) @ sub.basis)[ind3]
+    tied = TiedNullSpaceSolver(lr.mesh, MAT, C, lr.T, pos[refined_fixed_nodes(fixed, lr.P)], st)
+    r_all = tied.solve(lr.P @ x_s, col, pose)
+    assert relative_difference(glob.d[:n], r_all.d[:n]) < 1e-6
+    coarse = NullSpaceSolver(mesh, MAT, sub.basis, fixed, st).solve(x_s, col, pose)
+    every = LocalRefinedSolver(mesh, MAT, sub.basis, fixed, np.ones(len(mesh.tets), bool), st)
+    ref = every.restrict(every.solve(x_s, col, pose).d)
+    local = LocalRefinedSolver(mesh, MAT, sub.basis, fixed,
+                               tets_near(mesh, [[0.45, 0.55, 0.5]], 0.3), st)
+    r = local.solve(x_s, col, pose)
+    assert r.converged and len(local.local.hanging) > 0
+    d = local.restrict(r.d)
+    assert np.linalg.norm(sub.basis.T @ d.ravel()) <= 1e-8 * np.linalg.norm(d)
+    assert np.abs(d[fixed]).max() == 0.0
+    near, far = relative_difference(ref, d), relative_difference(ref, coarse.d)
+    assert near < 0.5 * far, (near, far)
+    # a warm start from the simulation nodes is lifted, from every node taken as it is
+    r2 = local.solve(x_s, col, pose, d0=d)
+    r3 = local.solve(x_s, col, pose, d0=r.d)
+    assert r2.converged and r3.iterations <= 1
+    assert relative_difference(d, local.restrict(r2.d)) < 1e-5
+    np.testing.assert_allclose(local.restrict(r3.d), d, atol=1e-9 * np.abs(d).max())
 
 
 @pytest.mark.parametrize("bad, msg", [

@@ -15,8 +15,10 @@ refined 1:8 N times and reports, at the simulation nodes, how far the simulation
 solution is from the refined one (||d - d_refined|| / ||d_refined||) and the two contact
 forces. Stored samples: --data DIR --index K [K ...] solves samples of a generated set again
 from a cold start as the set was made (from the configuration's free relaxation; pressed
-from first touch if the set was pressed), on the simulation mesh (how far from the stored
-target) and, with --refine N, on the refined mesh; --out is then a .json summary.
+from first touch if the set was pressed), on the mesh the set was solved on (the simulation
+mesh, or for a set generated with --refine-radius that mesh refined around each sample's
+contact node; how far from the stored target) and, with --refine N, on the uniformly refined
+mesh; --out is then a .json summary.
 """
 from __future__ import annotations
 
@@ -231,6 +233,7 @@ def _stored(args) -> int:
     import json
     from pathlib import Path
 
+    from ..datagen import task_solver
     from ..fem.refine import RefinedSolver, relative_difference
     from ..fem.solver import NullSpaceSolver
     from ..field.data import SampleSet
@@ -251,6 +254,7 @@ def _stored(args) -> int:
     col = scene.colliders[meta["collider"]]
     settings = set_solver_settings(meta)
     step, normals = heldout_press_step(meta), task_normals(args.data, meta)
+    radius = meta.get("sampling", {}).get("refine_radius")  # a set solved on refined meshes
     solver = NullSpaceSolver(scene.mesh, scene.material, scene.subspace.basis,
                              scene.fixed_nodes, settings)
     refined = (RefinedSolver(scene.mesh, scene.material, scene.subspace.basis,
@@ -262,14 +266,17 @@ def _stored(args) -> int:
         R = np.asarray(s["R"], np.float64)
         load, d0 = cold_press(s, normals, step)
         x_s = scene.subspace.deform(s["q"])
-        res = solver.solve(x_s, col, load, d0)
+        sol = solver if radius is None else task_solver(scene, int(s["contact_node"]), radius,
+                                                        settings)
+        res = sol.solve(x_s, col, load, d0)
+        d_res = res.d[:scene.mesh.n_nodes]  # at the simulation nodes
         d_free = np.zeros_like(x_s) if d0 is None else d0
         gt = stored_displacement(s)
         r_stored = np.asarray(s["r"], np.float64)
         rec = {"index": int(k), "depth": float(s["depth"]), "load_steps": load_steps(load),
                "converged": bool(res.converged), "seconds": res.seconds,
                "force": res.force.tolist(),
-               "difference_from_stored": relative_difference(gt, res.d)}
+               "difference_from_stored": relative_difference(gt, d_res)}
         if refined is not None:
             d_ref, ref, t_free = refined_contact(refined, scene, col, s, normals, step, free)
             pr = refined.problem
@@ -281,13 +288,14 @@ def _stored(args) -> int:
                        # the contact parts (what the field learns), at the simulation nodes
                        target_difference_from_refined=relative_difference(d_ref @ R, r_stored),
                        resolve_difference_from_refined=relative_difference(
-                           d_ref @ R, (res.d - d_free) @ R))
+                           d_ref @ R, (d_res - d_free) @ R))
             ok &= bool(ref.converged)
         ok &= bool(res.converged)
         records.append(rec)
         print(json.dumps(rec), flush=True)
     summary = {"data": str(args.data), "scene": scene.name, "variant": scene.variant,
                "collider": meta["collider"], "press_step": step, "refine": args.refine,
+               "refine_radius": radius,
                "samples": records}
     if args.refine:
         summary["target_difference_from_refined_mean"] = float(np.mean(

@@ -36,6 +36,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--press-step", type=float,
                    help="reach each depth by a press in load steps of at most this depth [m] "
                         "(default: one step per depth)")
+    p.add_argument("--refine-radius", type=float,
+                   help="solve each task on the mesh refined once within this distance [m] of "
+                        "its contact node (the ground truth resolved at the contact; default: "
+                        "the simulation mesh)")
     p.add_argument("--jobs", type=int, help="worker processes")
     p.add_argument("--seed", type=int, help="seed of the plan")
     p.add_argument("--skip-configurations", type=int,
@@ -57,7 +61,7 @@ def main(argv=None) -> int:
         settings = load_settings(a.scene, a.variant, {
             "configurations": a.configurations, "locations": a.locations,
             "rotations": a.rotations, "depths": a.depths, "max_depth": a.max_depth,
-            "press_step": a.press_step,
+            "press_step": a.press_step, "refine_radius": a.refine_radius,
             "jobs": a.jobs, "seed": a.seed, "skip_configurations": a.skip_configurations,
             "skip_locations": a.skip_locations, "skip_rotations": a.skip_rotations},
             config=a.config)

@@ -480,6 +480,99 @@ class NullSpaceSolver:
         return out
 
 
+class TiedContactProblem(ContactProblem):
+    """``ContactProblem`` on a mesh whose nodes are tied to fewer independent ones:
+    x = x_base + T d, with T (n_all, n_ind) sparse (a locally refined mesh's hanging nodes,
+    ``fem.refine.refine_local``) and d on the free dofs of the independent nodes. The
+    gradient and Hessian are T^T g and T^T H T; the energy is the same function."""
+
+    def __init__(self, elastic: ElasticModel, T: sp.spmatrix, free: np.ndarray,
+                 settings: SolverSettings):
+        mesh = elastic.mesh
+        self.elastic = elastic
+        self.n = mesh.n_nodes
+        T = sp.csr_matrix(T)
+        if T.shape[0] != self.n:
+            raise SolverError(f"T must have {self.n} rows (one per node), got {T.shape[0]}")
+        self.n_ind = T.shape[1]
+        free = np.asarray(free, dtype=bool)
+        if free.shape != (3 * self.n_ind,):
+            raise SolverError(f"free must be a mask of {3 * self.n_ind} dofs, got {free.shape}")
+        self.free = np.flatnonzero(free)
+        self.Tf = sp.csr_matrix(sp.kron(T, sp.identity(3), format="csr")[:, self.free])
+        self.TfT = self.Tf.T.tocsr()
+        self.h = mean_edge_length(mesh)
+        self.settings = settings
+        young = elastic.material.young
+        self.k = settings.penalty if settings.penalty is not None else \
+            settings.penalty_scale * young / self.h
+        self.contact_nodes = mesh.surface_nodes
+        self.areas = (surface_areas(mesh.nodes, mesh.faces)[self.contact_nodes]
+                      if settings.area_weighted else np.ones(len(self.contact_nodes)))
+        self.f_floor = settings.force_floor * young * self.h ** 2
+        self.diag_pos = elastic.diag_block_pos[self.contact_nodes]
+        self.x_base = mesh.nodes.copy()
+        self.contact = None
+
+    def positions(self, d: np.ndarray) -> np.ndarray:
+        return (self.x_base.ravel() + self.Tf @ d).reshape(self.n, 3)
+
+    def evaluate(self, d: np.ndarray):
+        st = self.settings
+        x = self.positions(d)
+        exact = st.hessian == "exact"
+        Ee, ge, d_op = self.elastic.energy_gradient_hessian(
+            x, project=False if exact else _PROJECT[st.projection])
+        Ec, gc, Hgn, Hfull, pen = self.contact.all_terms(x[self.contact_nodes])
+        g_el = np.zeros(3 * self.n_ind)
+        g_el[self.free] = self.TfT @ ge
+        cdofs = (3 * self.contact_nodes[:, None] + np.arange(3)).ravel()
+        ge[cdofs] += gc.ravel()
+        f_scale = max(float(np.linalg.norm(gc, axis=1).sum())
+                      + float(np.linalg.norm(g_el.reshape(-1, 3), axis=1).sum()), self.f_floor)
+        d_op[self.diag_pos] += Hfull if exact else Hgn
+        A = self._reduced(d_op)
+        if exact:
+            def A_pre():
+                _, _, d_pre = self.elastic.energy_gradient_hessian(x, project=_PROJECT[st.projection])
+                d_pre[self.diag_pos] += Hgn
+                return self._reduced(d_pre)
+        else:
+            A_pre = A
+        return Ee + Ec, self.TfT @ ge, A, A_pre, -gc, pen, f_scale
+
+    def _reduced(self, data: np.ndarray) -> sp.csr_matrix:
+        return sp.csr_matrix(self.TfT @ self.elastic.matrix(data) @ self.Tf)
+
+
+class TiedNullSpaceSolver(NullSpaceSolver):
+    """``NullSpaceSolver`` over a ``TiedContactProblem``: ``mesh`` has every node, ``T``
+    (n_all, n_ind) ties them to the independent ones, ``basis`` (3 n_ind, k) is the
+    constraint basis on the independent nodes (C^T d = 0) and ``fixed_nodes`` index the
+    independent nodes. ``solve`` takes x_s (n_all, 3) and a warm start d0 (n_ind, 3);
+    its result's x and d are over every node."""
+
+    def __init__(self, mesh: TetMesh, material: Material, basis: sp.spmatrix, T: sp.spmatrix,
+                 fixed_nodes=None, settings: SolverSettings | None = None):
+        self.mesh = mesh
+        self.settings = settings or SolverSettings()
+        if self.settings.preconditioner not in ("schur", "lu", "jacobi"):
+            raise SolverError("preconditioner must be schur | lu | jacobi, got "
+                              f"{self.settings.preconditioner!r}")
+        self.method = "pcg"
+        T = sp.csr_matrix(T)
+        basis = sp.csr_matrix(basis)
+        if basis.shape[0] != 3 * T.shape[1]:
+            raise SolverError(f"basis must have {3 * T.shape[1]} rows, got {basis.shape[0]}")
+        self.elastic = ElasticModel(mesh, material)
+        free = free_dof_mask(T.shape[1], fixed_nodes)
+        self.prob = TiedContactProblem(self.elastic, T, free, self.settings)
+        self.C = basis[self.prob.free]
+        self.S = NullSpaceProjector(self.C)
+        self._kkt_C = None
+        self.linear = LinearSolver(self.settings, self.S, self.C)
+
+
 def solve_nullspace(mesh: TetMesh, material: Material, basis: sp.spmatrix, fixed_nodes,
                     x_s: np.ndarray, collider: Collider, pose,
                     settings: SolverSettings | None = None, d0=None) -> FemResult:
