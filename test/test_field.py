@@ -455,58 +455,6 @@ def test_contact_frame_training_targets_are_turned_into_each_samples_frame():
         build_data([far], mesh, sub, TrainConfig(), frame="contact", collider=col)
 
 
-def test_axis_frame_forgets_the_spin_about_the_axis_in_training_and_at_run_time():
-    """features.axis_frame: e3 the capsule's axis, e1 the contact direction's part normal to
-    it. A capsule pressed at one spot, turned about its own axis, gives the same frame, so
-    the same training inputs and targets, and the run time builds that frame too."""
-    from contact_deform.colliders import Capsule
-    from contact_deform.field.features import (axis_frame, contact_direction,
-                                               surface_contact_direction)
-    from contact_deform.field.train import TrainConfig, build_data
-    from contact_deform.geometry import Pose
-
-    mesh, sub = toy_subspace()
-    col = Capsule(r=0.01, half_length=0.02)
-    q = sub.rest_state()
-    xs = sub.deform(q)
-    surf = xs[mesh.surface_nodes]
-    tilt = axis_angle_to_matrix([0.0, 0.7, 0.0])  # the axis 0.7 rad off the vertical
-    t = np.array([0.1, 0.05, 0.1 + 0.02])  # above the top face, the lower end pressing in
-    rng = np.random.default_rng(8)
-    d = rng.normal(size=(mesh.n_nodes, 3)) * 1e-3
-    smps, frames = [], []
-    for i, spin in enumerate((0.0, 1.3, -2.4)):
-        R = tilt @ axis_angle_to_matrix([0.0, 0.0, spin])  # the same capsule, spun about its axis
-        np.testing.assert_allclose(R[:, 2], tilt[:, 2], atol=1e-15)
-        c = surface_contact_direction(col, R, t, surf)
-        assert c is not None
-        Rf = axis_frame(R, c)
-        np.testing.assert_allclose(Rf.T @ Rf, np.eye(3), atol=1e-12)
-        assert np.linalg.det(Rf) > 0
-        np.testing.assert_allclose(Rf[:, 2], R[:, 2], atol=1e-12)  # e3: the axis
-        cp = c - (c @ R[:, 2]) * R[:, 2]
-        np.testing.assert_allclose(Rf[:, 0], cp / np.linalg.norm(cp), atol=1e-9)  # e1
-        frames.append(Rf)
-        smps.append({"r": d @ R, "q": q, "R": R, "t": t, "config_index": 0, "contact_node": i})
-    for Rf in frames[1:]:
-        np.testing.assert_allclose(Rf, frames[0], atol=1e-9)
-    data = build_data(smps, mesh, sub, TrainConfig(far_fraction=1.0), frame="axis", collider=col)
-    assert data.frame_meta["frame"] == "axis"
-    phi = col.sdf_world(Pose(smps[0]["R"], t), surf)[0]
-    np.testing.assert_allclose(axis_frame(smps[0]["R"], contact_direction(surf, phi, t)),
-                               frames[0], atol=1e-12)  # the trainer's frame is the run time's
-    for i in range(1, 3):
-        a, b = data.nodes.sid == 0, data.nodes.sid == i
-        np.testing.assert_allclose(data.nodes.z[b], data.nodes.z[a], atol=1e-9)
-        np.testing.assert_allclose(data.nodes.r[b], data.nodes.r[a], atol=1e-9)
-    m = random_field(sub.n_handles, True)
-    rt = FieldRuntime(m, dtype=np.float64, meta={"frame": "axis"})
-    assert rt.frame_from_surface and rt.needs_surface
-    np.testing.assert_allclose(rt.field_rotation(smps[1]["R"], t, surf, col), frames[0], atol=1e-9)
-    with pytest.raises(DataError, match="needs the collider"):
-        build_data(smps, mesh, sub, TrainConfig(), frame="axis")
-
-
 def test_reach_holds_the_stated_share_of_each_samples_energy():
     from contact_deform.field.train import energy_radius
 

@@ -18,7 +18,7 @@ import numpy as np
 from ..geometry import Pose
 
 
-FRAMES = ("collider", "translation", "contact", "axis")
+FRAMES = ("collider", "translation", "contact")
 UP = (0.0, 0.0, 1.0)  # the scenes' up axis (world z): the "contact" frame's e1 reference
 CONTACT_MARGIN = 1e-3  # [m] default softness of the "contact" frame's weights
 CONTACT_CUTOFF = 8.0  # the weights reach zero at phi = CONTACT_CUTOFF x margin
@@ -48,9 +48,8 @@ def frame_rotation(R: np.ndarray, frame: str) -> np.ndarray:
         return np.asarray(R, np.float64)
     if frame == "translation":
         return np.eye(3)
-    if frame in ("contact", "axis"):
-        raise ValueError(f"the {frame!r} frame depends on the surface: use contact_frame or "
-                         "axis_frame")
+    if frame == "contact":
+        raise ValueError("the 'contact' frame depends on the surface: use contact_frame")
     raise ValueError(f"field frame must be one of {FRAMES}, found {frame!r}")
 
 
@@ -130,25 +129,6 @@ def contact_frame(e3: np.ndarray | None, up=UP) -> np.ndarray:
     # e2 = e3 x e1
     fx, fy, fz = cy * ez - cz * ey, cz * ex - cx * ez, cx * ey - cy * ex
     return np.array([[ex, fx, cx], [ey, fy, cy], [ez, fz, cz]])
-
-
-def axis_frame(R: np.ndarray, c: np.ndarray | None, up=UP) -> np.ndarray:
-    """(3,3) the "axis" frame R_f of a collider symmetric about its local z axis (a capsule,
-    centred on its origin): e3 that axis, R[:, 2], and e1 the contact direction c
-    (``contact_direction``, from the collider's origin to the contact; None: -up) projected
-    normal to it, e2 = e3 x e1 (``contact_frame`` with e3 the axis and c as its reference,
-    so a press along the axis, where c has no normal part, blends smoothly into a fixed
-    world axis as the "contact" frame does on top).
-
-    The collider frame T_c (paper Eq. 2) of such a collider has a free spin about its axis:
-    two presses that differ by that spin are one contact, but their points z = T_c^-1 x
-    differ, and a field trained on a few collider rotations must learn the invariance from
-    them. In this frame they are the same inputs: what is left of the rotation is the
-    axis' tilt against the contact and its azimuth over the object (our choice; the paper
-    does not treat symmetric colliders)."""
-    a = np.asarray(R, np.float64)[:, 2]
-    ref = -np.asarray(up, np.float64) if c is None else np.asarray(c, np.float64)
-    return contact_frame(a, ref)
 
 
 def surface_contact_direction(collider, R: np.ndarray, t: np.ndarray, points: np.ndarray,

@@ -25,10 +25,9 @@ import torch
 from torch import nn
 
 from ..errors import ConfigError
-from .features import (CONTACT_MARGIN, FRAMES, UP, Normalisation, axis_frame, contact_frame,
-                       field_direction, frame_rotation, press_depth, relative_frames,
-                       relative_frames_grad, surface_contact_direction, surface_contact_frame,
-                       surface_inputs)
+from .features import (CONTACT_MARGIN, FRAMES, UP, Normalisation, contact_frame, field_direction,
+                       frame_rotation, press_depth, relative_frames, relative_frames_grad,
+                       surface_contact_frame, surface_inputs)
 from .geometry import GEOMETRY_INPUTS
 from .nullspace import PROJECTIONS
 
@@ -309,9 +308,8 @@ class FieldRuntime:
 
     @property
     def frame_from_surface(self) -> bool:
-        """Whether ``field_rotation`` needs the object's surface (the "contact" and "axis"
-        frames)."""
-        return self.frame in ("contact", "axis")
+        """Whether ``field_rotation`` needs the object's surface (the "contact" frame)."""
+        return self.frame == "contact"
 
     @property
     def depth_input(self) -> bool:
@@ -369,10 +367,6 @@ class FieldRuntime:
         build z and u with it (z = (x - t) R_f, u = r R_f^T) and hold it for the substep:
         the field's derivatives (drdz, grad_q, vjp) take R_f as given (a lagged frame, like
         a lagged contact normal)."""
-        if self.frame == "axis":  # features.axis_frame
-            c = (None if surface is None or collider is None or t is None else
-                 surface_contact_direction(collider, R, t, surface, self.frame_margin))
-            return axis_frame(R, c, self.frame_up)
         if self.frame != "contact":
             return frame_rotation(R, self.frame)
         if surface is None or collider is None or t is None:

@@ -21,8 +21,8 @@ from ..errors import DataError
 from .data import NO_CONTACT
 from ..geometry import Pose
 from .features import (CONTACT_CUTOFF, CONTACT_MARGIN, FRAMES, UP, Normalisation,
-                       axis_frame, contact_direction, contact_direction_or_nearest,
-                       contact_frame, frame_rotation, relative_frames)
+                       contact_direction, contact_direction_or_nearest, contact_frame,
+                       frame_rotation, relative_frames)
 from .geometry import GEOMETRY_INPUTS, node_geometry
 from .model import ContactField, FieldConfig
 from .nullspace import PROJECTED
@@ -233,8 +233,8 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
         raise DataError(f"TrainConfig.val_by must be one of {VAL_BY}, found {cfg.val_by!r}")
     if frame not in FRAMES:
         raise DataError(f"field frame must be one of {FRAMES}, found {frame!r}")
-    if frame in ("contact", "axis") and collider is None:
-        raise DataError(f"the {frame!r} field frame needs the collider (build_data collider=)")
+    if frame == "contact" and collider is None:
+        raise DataError("the 'contact' field frame needs the collider (build_data collider=)")
     sn = mesh.surface_nodes
     rng = np.random.default_rng(cfg.seed)
     edges = surface_edges(mesh.faces)
@@ -260,8 +260,6 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
                                 f"{CONTACT_CUTOFF * CONTACT_MARGIN * 1e3:.0f} mm of the "
                                 "collider, no contact frame")
             Rf = contact_frame(e3, UP)
-        elif frame == "axis":  # features.axis_frame, from the same contact direction
-            Rf = axis_frame(R, contact_direction(xs[sn], phi_s, t), UP)
         else:
             Rf = frame_rotation(R, frame)
         # the direction input (features.field_direction), in the field's frame
@@ -308,7 +306,7 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
     sw = 1.0 / np.maximum(msq, floor) if cfg.relative_weighting else np.ones(len(msq))
     return FieldData(np.stack(rels), W, cat(nd), cat(ea), cat(eb), groups,
                      float(max(reach_z) if reach_z else 0.0), rmax, len(rels), sw / sw.mean(),
-                     frame_meta={"frame": frame} if frame not in ("contact", "axis") else
+                     frame_meta={"frame": frame} if frame != "contact" else
                      {"frame": frame, "frame_up": list(UP), "frame_margin": CONTACT_MARGIN},
                      frames=np.stack(rots), depth=np.asarray(depths),
                      direction=np.asarray(dirs, np.float64).reshape(-1, 3))
