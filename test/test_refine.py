@@ -97,19 +97,23 @@ def _subspace(mesh, n_handles, rng):
     return LinearSubspace(X, np.full(n_handles, POINT), C, sp.csr_matrix(W))
 
 
+def _pressed_block():
+    """A block held at its base, a 6-handle subspace at rest, a sphere pressing its top."""
+    rng = np.random.default_rng(5)
+    mesh = box_tet_mesh([0, 0, 0], [1.0, 1.0, 0.5], (4, 4, 2))
+    sub = _subspace(mesh, 6, rng)
+    fixed = np.flatnonzero(mesh.nodes[:, 2] < 1e-9)
+    pose = Pose(np.eye(3), [0.45, 0.55, 0.5 + 0.3 - 0.06])
+    return (mesh, sub, fixed, sub.deform(sub.rest_state()), pose,
+            SolverSettings(newton_rtol=1e-9), Sphere(0.3))
+
+
 def test_nullspace_contact_converges_under_refinement():
     """A sphere pressing a block held at its base: at the simulation nodes, the solutions on
     the mesh refined 0, 1 and 2 times approach one another (each refinement moves the answer
     less; from a third level they lie 0.48, 0.20 and 0.08 away), and the refined solve keeps
     its own constraint U_f^T d_f = 0 and its fixed nodes."""
-    rng = np.random.default_rng(5)
-    mesh = box_tet_mesh([0, 0, 0], [1.0, 1.0, 0.5], (4, 4, 2))
-    sub = _subspace(mesh, 6, rng)
-    fixed = np.flatnonzero(mesh.nodes[:, 2] < 1e-9)
-    x_s = sub.deform(sub.rest_state())
-    pose = Pose(np.eye(3), [0.45, 0.55, 0.5 + 0.3 - 0.06])
-    st = SolverSettings(newton_rtol=1e-9)
-    col = Sphere(0.3)
+    mesh, sub, fixed, x_s, pose, st, col = _pressed_block()
     r0 = NullSpaceSolver(mesh, MAT, sub.basis, fixed, st).solve(x_s, col, pose)
     sols = [r0]
     for levels in (1, 2):
@@ -195,14 +199,7 @@ def test_local_refinement_solves_with_the_simulation_null_space():
     the simulation nodes' constraint, its solution at those nodes is in the simulation
     mesh's null space (U^T d = 0), keeps the fixed nodes, and lies nearer the everywhere-
     refined answer (same constraint) than the simulation mesh's own solution does."""
-    rng = np.random.default_rng(5)
-    mesh = box_tet_mesh([0, 0, 0], [1.0, 1.0, 0.5], (4, 4, 2))
-    sub = _subspace(mesh, 6, rng)
-    fixed = np.flatnonzero(mesh.nodes[:, 2] < 1e-9)
-    x_s = sub.deform(sub.rest_state())
-    pose = Pose(np.eye(3), [0.45, 0.55, 0.5 + 0.3 - 0.06])
-    st = SolverSettings(newton_rtol=1e-9)
-    col = Sphere(0.3)
+    mesh, sub, fixed, x_s, pose, st, col = _pressed_block()
     n = mesh.n_nodes
     glob = RefinedSolver(mesh, MAT, sub.basis, fixed, st, 1).solve(x_s, col, pose)
     lr = refine_local(mesh, np.ones(len(mesh.tets), bool))

@@ -143,15 +143,7 @@ class ContactProblem:
         self.elastic = elastic
         self.n = mesh.n_nodes
         self.free = np.flatnonzero(free)  # (N_f,) dof indices
-        self.h = mean_edge_length(mesh)
-        self.settings = settings
-        young = elastic.material.young
-        self.k = settings.penalty if settings.penalty is not None else \
-            settings.penalty_scale * young / self.h
-        self.contact_nodes = mesh.surface_nodes  # (s,) candidate contact points
-        self.areas = (surface_areas(mesh.nodes, mesh.faces)[self.contact_nodes]
-                      if settings.area_weighted else np.ones(len(self.contact_nodes)))
-        self.f_floor = settings.force_floor * young * self.h ** 2
+        self._penalty_setup(mesh, settings)
         # reduced CSR pattern: positions of the free x free entries in the full data
         marker = elastic.matrix(np.arange(elastic.nnz, dtype=np.float64))
         red = marker[self.free][:, self.free].tocsr()
@@ -161,6 +153,19 @@ class ContactProblem:
         self.diag_pos = elastic.diag_block_pos[self.contact_nodes]  # (s, 3, 3)
         self.x_base = mesh.nodes.copy()
         self.contact: PenaltyContact | None = None
+
+    def _penalty_setup(self, mesh: TetMesh, settings: SolverSettings) -> None:
+        """The penalty contact's constants: stiffness k from the mean edge length h, the
+        candidate contact points (the surface nodes) and their area weights."""
+        self.h = mean_edge_length(mesh)
+        self.settings = settings
+        young = self.elastic.material.young
+        self.k = settings.penalty if settings.penalty is not None else \
+            settings.penalty_scale * young / self.h
+        self.contact_nodes = mesh.surface_nodes  # (s,) candidate contact points
+        self.areas = (surface_areas(mesh.nodes, mesh.faces)[self.contact_nodes]
+                      if settings.area_weighted else np.ones(len(self.contact_nodes)))
+        self.f_floor = settings.force_floor * young * self.h ** 2
 
     @property
     def n_free(self) -> int:
@@ -192,8 +197,8 @@ class ContactProblem:
         Ee, ge, d_op = self.elastic.energy_gradient_hessian(
             x, project=False if exact else _PROJECT[st.projection])
         Ec, gc, Hgn, Hfull, pen = self.contact.all_terms(x[self.contact_nodes])
-        ge_free = np.zeros(3 * self.n)
-        ge_free[self.free] = ge[self.free]
+        ge_free = np.zeros(self._n_dofs)
+        ge_free[self.free] = self._reduced_gradient(ge)
         f_scale = max(float(np.linalg.norm(gc, axis=1).sum())
                       + float(np.linalg.norm(ge_free.reshape(-1, 3), axis=1).sum()), self.f_floor)
         cdofs = (3 * self.contact_nodes[:, None] + np.arange(3)).ravel()
@@ -207,7 +212,15 @@ class ContactProblem:
                 return self._reduced(d_pre)
         else:
             A_pre = A
-        return Ee + Ec, ge[self.free], A, A_pre, -gc, pen, f_scale
+        return Ee + Ec, self._reduced_gradient(ge), A, A_pre, -gc, pen, f_scale
+
+    @property
+    def _n_dofs(self) -> int:
+        """Dofs the free ones index (every node's)."""
+        return 3 * self.n
+
+    def _reduced_gradient(self, g: np.ndarray) -> np.ndarray:
+        return g[self.free]
 
     def _reduced(self, data: np.ndarray) -> sp.csr_matrix:
         return sp.csr_matrix((data[self.sel], self.r_indices, self.r_indptr),
@@ -501,15 +514,7 @@ class TiedContactProblem(ContactProblem):
         self.free = np.flatnonzero(free)
         self.Tf = sp.csr_matrix(sp.kron(T, sp.identity(3), format="csr")[:, self.free])
         self.TfT = self.Tf.T.tocsr()
-        self.h = mean_edge_length(mesh)
-        self.settings = settings
-        young = elastic.material.young
-        self.k = settings.penalty if settings.penalty is not None else \
-            settings.penalty_scale * young / self.h
-        self.contact_nodes = mesh.surface_nodes
-        self.areas = (surface_areas(mesh.nodes, mesh.faces)[self.contact_nodes]
-                      if settings.area_weighted else np.ones(len(self.contact_nodes)))
-        self.f_floor = settings.force_floor * young * self.h ** 2
+        self._penalty_setup(mesh, settings)
         self.diag_pos = elastic.diag_block_pos[self.contact_nodes]
         self.x_base = mesh.nodes.copy()
         self.contact = None
@@ -517,29 +522,12 @@ class TiedContactProblem(ContactProblem):
     def positions(self, d: np.ndarray) -> np.ndarray:
         return (self.x_base.ravel() + self.Tf @ d).reshape(self.n, 3)
 
-    def evaluate(self, d: np.ndarray):
-        st = self.settings
-        x = self.positions(d)
-        exact = st.hessian == "exact"
-        Ee, ge, d_op = self.elastic.energy_gradient_hessian(
-            x, project=False if exact else _PROJECT[st.projection])
-        Ec, gc, Hgn, Hfull, pen = self.contact.all_terms(x[self.contact_nodes])
-        g_el = np.zeros(3 * self.n_ind)
-        g_el[self.free] = self.TfT @ ge
-        cdofs = (3 * self.contact_nodes[:, None] + np.arange(3)).ravel()
-        ge[cdofs] += gc.ravel()
-        f_scale = max(float(np.linalg.norm(gc, axis=1).sum())
-                      + float(np.linalg.norm(g_el.reshape(-1, 3), axis=1).sum()), self.f_floor)
-        d_op[self.diag_pos] += Hfull if exact else Hgn
-        A = self._reduced(d_op)
-        if exact:
-            def A_pre():
-                _, _, d_pre = self.elastic.energy_gradient_hessian(x, project=_PROJECT[st.projection])
-                d_pre[self.diag_pos] += Hgn
-                return self._reduced(d_pre)
-        else:
-            A_pre = A
-        return Ee + Ec, self.TfT @ ge, A, A_pre, -gc, pen, f_scale
+    @property
+    def _n_dofs(self) -> int:
+        return 3 * self.n_ind
+
+    def _reduced_gradient(self, g: np.ndarray) -> np.ndarray:
+        return self.TfT @ g
 
     def _reduced(self, data: np.ndarray) -> sp.csr_matrix:
         return sp.csr_matrix(self.TfT @ self.elastic.matrix(data) @ self.Tf)
