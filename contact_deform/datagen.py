@@ -241,33 +241,34 @@ def _init_worker(scene_name: str, variant: str, collider_name: str, solver_dict:
                  out: str, subtract_free: bool = False, press_step: float | None = None,
                  refine_radius: float | None = None) -> None:
     """Per process: build the scene and the solver once (with ``refine_radius``, the
-    solver is built per task, around its contact node: ``task_solver``)."""
-    from .fem.solver import NullSpaceSolver, SolverSettings
+    solver is built per task, around its contact node: ``solver_for``)."""
+    from .fem.solver import SolverSettings
     from .scenes import build_scene
 
     scene = build_scene(scene_name, variant)
     settings = from_dict(SolverSettings, dict(solver_dict), "generate.solver")
     _STATE.update(scene=scene, collider=scene.colliders[collider_name], out=Path(out),
                   subtract_free=bool(subtract_free), free={}, press_step=press_step,
-                  refine_radius=refine_radius, solver_settings=settings,
-                  solver=NullSpaceSolver(scene.mesh, scene.material, scene.subspace.basis,
-                                         scene.fixed_nodes, settings))
+                  refine_radius=refine_radius,
+                  solver=solver_for(scene, refine_radius, settings))
 
 
-def task_solver(scene, contact_node: int, refine_radius: float | None, settings):
-    """The solver for one task: the scene's simulation mesh (None), or that mesh refined
-    once within ``refine_radius`` of the contact node's rest position
-    (``GenerateSettings.refine_radius``)."""
+def solver_for(scene, refine_radius: float | None, settings):
+    """The solver of a sample set's samples, as a function of a sample's contact node: one
+    null-space solver on the simulation mesh for every sample (``refine_radius`` None), or
+    a new one per call on that mesh refined once within ``refine_radius`` of the contact
+    node's rest position (``GenerateSettings.refine_radius``)."""
     from .fem.refine import LocalRefinedSolver, tets_near
     from .fem.solver import NullSpaceSolver
 
     if refine_radius is None:
-        return NullSpaceSolver(scene.mesh, scene.material, scene.subspace.basis,
-                               scene.fixed_nodes, settings)
-    return LocalRefinedSolver(scene.mesh, scene.material, scene.subspace.basis,
-                              scene.fixed_nodes,
-                              tets_near(scene.mesh, scene.mesh.nodes[[int(contact_node)]],
-                                        float(refine_radius)), settings)
+        solver = NullSpaceSolver(scene.mesh, scene.material, scene.subspace.basis,
+                                 scene.fixed_nodes, settings)
+        return lambda contact_node: solver
+    return lambda contact_node: LocalRefinedSolver(
+        scene.mesh, scene.material, scene.subspace.basis, scene.fixed_nodes,
+        tets_near(scene.mesh, scene.mesh.nodes[[int(contact_node)]], float(refine_radius)),
+        settings)
 
 
 def _fresh_preconditioner(solver) -> None:
@@ -289,7 +290,7 @@ def _free_relaxation(config_index: int, q: np.ndarray, xs: np.ndarray) -> np.nda
     if np.allclose(q, scene.subspace.rest_state(), rtol=0.0, atol=1e-12):
         return np.zeros_like(xs)  # the rest state is in equilibrium (no force to relax)
     if config_index not in cache:
-        collider, solver = _STATE["collider"], _STATE["solver"]
+        collider, solver = _STATE["collider"], _STATE["solver"](None)
         res = solver.solve(xs, collider, far_pose(xs))
         if not (np.all(np.isfinite(res.d)) and res.converged):
             raise RuntimeError(f"no-contact relaxation of configuration {config_index} did not "
@@ -340,10 +341,9 @@ def _solve_task(job: dict, report=None) -> list[dict]:
     as it exists, and returns [])."""
     from .geometry import Pose
 
-    scene, collider, solver, out = (_STATE[k] for k in ("scene", "collider", "solver", "out"))
+    scene, collider, out = (_STATE[k] for k in ("scene", "collider", "out"))
     radius = _STATE.get("refine_radius")
-    if radius is not None:  # the mesh refined around this task's contact node
-        solver = task_solver(scene, job["contact_node"], radius, _STATE["solver_settings"])
+    solver = _STATE["solver"](job["contact_node"])  # refined: around this task's contact node
     _fresh_preconditioner(solver)
     q = np.asarray(job["q"])
     R = np.asarray(job["R"]).reshape(3, 3)

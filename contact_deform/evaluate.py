@@ -468,10 +468,10 @@ def fem_inprocess(inp: Inputs, k: int) -> dict | None:
     its plan gives the press direction), and how far the re-solve lands from the stored
     target (max |d - R r| / max |R r|). A set generated with ``refine_radius`` is solved
     as it was made, on the mesh refined around each sample's contact node
-    (``datagen.task_solver``), and compared at the simulation nodes."""
+    (``datagen.solver_for``), and compared at the simulation nodes."""
     if k <= 0:
         return None
-    from .datagen import task_solver
+    from .datagen import solver_for
     from .heldout import (cold_press, load_steps, set_solver_settings, stored_displacement,
                           task_normals)
 
@@ -479,7 +479,7 @@ def fem_inprocess(inp: Inputs, k: int) -> dict | None:
     meta = SampleSet(inp.heldout_dir).meta
     settings = set_solver_settings(meta, "heldout meta.solver")
     radius = meta.get("sampling", {}).get("refine_radius")
-    solver = task_solver(scene, 0, None, settings) if radius is None else None
+    solver = solver_for(scene, radius, settings)
     col = scene.colliders[inp.collider]
     step = heldout_press_step(meta)
     normals = task_normals(inp.heldout_dir, meta)
@@ -487,8 +487,7 @@ def fem_inprocess(inp: Inputs, k: int) -> dict | None:
     ms, dev, steps = [], [], []
     for s in inp.heldout[:k]:
         load, d0 = cold_press(s, normals, step)
-        sol = solver if radius is None else task_solver(scene, int(s["contact_node"]), radius,
-                                                        settings)
+        sol = solver(s["contact_node"])
         t0 = time.perf_counter()
         res = sol.solve(scene.subspace.deform(s["q"]), col, load, d0)
         ms.append((time.perf_counter() - t0) * 1e3)

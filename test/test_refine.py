@@ -17,7 +17,7 @@ from contact_deform.fem.refine import (LocalRefinedSolver, RefinedProblem, Refin
                                        refine_local, refine_tets, refined_fixed_nodes,
                                        relative_difference, tets_near)
 from contact_deform.fem.solver import (NullSpaceSolver, SolverSettings, TiedContactProblem,
-                                       TiedNullSpaceSolver, free_dof_mask)
+                                       free_dof_mask)
 from contact_deform.geometry import Pose
 from contact_deform.mesh import TetMesh, box_tet_mesh
 from contact_deform.subspace.base import POINT, LinearSubspace
@@ -208,7 +208,7 @@ def test_local_refinement_solves_with_the_simulation_null_space():
     pos[lr.independent] = np.arange(len(lr.independent))
     ind3 = (3 * lr.independent[:, None] + np.arange(3)).ravel()
     C = sp.csr_matrix(sp.kron(lr.P, sp.identity(3)) @ sub.basis)[ind3]
-    tied = TiedNullSpaceSolver(lr.mesh, MAT, C, lr.T, pos[refined_fixed_nodes(fixed, lr.P)], st)
+    tied = NullSpaceSolver(lr.mesh, MAT, C, pos[refined_fixed_nodes(fixed, lr.P)], st, tie=lr.T)
     r_all = tied.solve(lr.P @ x_s, col, pose)
     assert relative_difference(glob.d[:n], r_all.d[:n]) < 1e-6
     coarse = NullSpaceSolver(mesh, MAT, sub.basis, fixed, st).solve(x_s, col, pose)

@@ -233,9 +233,8 @@ def _stored(args) -> int:
     import json
     from pathlib import Path
 
-    from ..datagen import task_solver
+    from ..datagen import solver_for
     from ..fem.refine import RefinedSolver, relative_difference
-    from ..fem.solver import NullSpaceSolver
     from ..field.data import SampleSet
     from ..heldout import (cold_press, heldout_press_step, load_steps, refined_contact,
                            set_solver_settings, stored_displacement, task_normals)
@@ -255,8 +254,7 @@ def _stored(args) -> int:
     settings = set_solver_settings(meta)
     step, normals = heldout_press_step(meta), task_normals(args.data, meta)
     radius = meta.get("sampling", {}).get("refine_radius")  # a set solved on refined meshes
-    solver = NullSpaceSolver(scene.mesh, scene.material, scene.subspace.basis,
-                             scene.fixed_nodes, settings)
+    solver = solver_for(scene, radius, settings)
     refined = (RefinedSolver(scene.mesh, scene.material, scene.subspace.basis,
                              scene.fixed_nodes, settings, args.refine) if args.refine else None)
     free: dict = {}
@@ -266,9 +264,7 @@ def _stored(args) -> int:
         R = np.asarray(s["R"], np.float64)
         load, d0 = cold_press(s, normals, step)
         x_s = scene.subspace.deform(s["q"])
-        sol = solver if radius is None else task_solver(scene, int(s["contact_node"]), radius,
-                                                        settings)
-        res = sol.solve(x_s, col, load, d0)
+        res = solver(s["contact_node"]).solve(x_s, col, load, d0)
         d_res = res.d[:scene.mesh.n_nodes]  # at the simulation nodes
         d_free = np.zeros_like(x_s) if d0 is None else d0
         gt = stored_displacement(s)

@@ -156,8 +156,7 @@ class RefinedSolver:
 # the means of the edge ends. The unknowns are the independent nodes (the simulation nodes
 # and the midpoints that do not hang); T maps them to every node.
 
-# a boundary triangle (a, b, c) with edge midpoints ab, bc, ca, split in four with the
-# parent's orientation: (a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca)
+# a tet's four faces (as node sets: their keys are sorted)
 _TET_FACE_IDX = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
 
 
@@ -168,8 +167,7 @@ def _edge_keys(e: np.ndarray, n: int) -> np.ndarray:
 
 @dataclass
 class LocalRefinement:
-    """The simulation mesh refined 1:8 in the tets of ``refined`` (a (m,) mask), the others
-    kept. ``mesh``: every node (the n simulation nodes first, then the midpoints) and tet
+    """The simulation mesh refined 1:8 in some tets (``refine_local``), the others kept. ``mesh``: every node (the n simulation nodes first, then the midpoints) and tet
     (the kept tets, then the children), with the true boundary (a kept tet's face against a
     refined neighbour is not boundary). ``P`` (n_all, n): linear interpolation from the
     simulation nodes. ``T`` (n_all, n_ind): every node from the independent ones
@@ -181,7 +179,6 @@ class LocalRefinement:
     T: sp.csr_matrix
     independent: np.ndarray
     hanging: np.ndarray
-    refined: np.ndarray
 
 
 def refine_local(mesh: TetMesh, refined) -> LocalRefinement:
@@ -226,6 +223,7 @@ def refine_local(mesh: TetMesh, refined) -> LocalRefinement:
         k = _edge_keys(np.stack([a, b], axis=1), n)
         return n + order[np.searchsorted(ekey[order], k)]
 
+    # a refined triangle (a, b, c) split in four with the parent's orientation
     fs = faces[in_r]
     a, b, c = fs.T
     ab, bc, ca = midpoint(a, b), midpoint(b, c), midpoint(c, a)
@@ -234,7 +232,7 @@ def refine_local(mesh: TetMesh, refined) -> LocalRefinement:
     fine = TetMesh(Xf, all_tets)
     fine.faces = np.concatenate([faces[~in_r], split])
     fine.surface_nodes = np.unique(fine.faces)
-    return LocalRefinement(fine, _midpoint_map(n, edges), T, independent, hanging, mask)
+    return LocalRefinement(fine, _midpoint_map(n, edges), T, independent, hanging)
 
 
 def _rows_in(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -265,7 +263,7 @@ class LocalRefinedSolver:
 
     def __init__(self, mesh: TetMesh, material, basis: sp.spmatrix, fixed_nodes, refined,
                  settings=None):
-        from .solver import TiedNullSpaceSolver
+        from .solver import NullSpaceSolver
 
         self.coarse = mesh
         self.local = lr = refine_local(mesh, refined)
@@ -276,8 +274,8 @@ class LocalRefinedSolver:
         pos = np.full(lr.mesh.n_nodes, -1, dtype=np.int64)
         pos[lr.independent] = np.arange(n_ind)
         fixed_ind = pos[fixed_all]
-        self.solver = TiedNullSpaceSolver(lr.mesh, material, C, lr.T, fixed_ind[fixed_ind >= 0],
-                                          settings)
+        self.solver = NullSpaceSolver(lr.mesh, material, C, fixed_ind[fixed_ind >= 0], settings,
+                                      tie=lr.T)
 
     def lift(self, x: np.ndarray) -> np.ndarray:
         return np.asarray(self.local.P @ np.asarray(x, dtype=np.float64).reshape(-1, 3))

@@ -412,11 +412,16 @@ class NullSpaceSolver:
     basis: (3n, k) sparse subspace basis U (x.ravel() = U q + offset); fixed_nodes:
     Dirichlet nodes (d = 0); method: "pcg" (filtered PCG, Ascher & Boxerman 2003) or
     "kkt" (Lagrange multipliers, direct KKT solves; the verification reference).
-    Reusable across many solves (pattern, projector, penalty set up once)."""
+    Reusable across many solves (pattern, projector, penalty set up once).
+
+    tie: (n, n_ind) sparse, or None. With it, the mesh's nodes are tied to n_ind independent
+    ones (x = x_base + T d: a locally refined mesh's hanging nodes, ``fem.refine.refine_local``;
+    ``TiedContactProblem``), and ``basis`` (3 n_ind, k), ``fixed_nodes`` and a warm start d0
+    (n_ind, 3) are on the independent nodes; x_s and the result's x and d are over every node."""
 
     def __init__(self, mesh: TetMesh, material: Material, basis: sp.spmatrix, fixed_nodes=None,
                  settings: SolverSettings | None = None, method: str = "pcg",
-                 elastic: ElasticModel | None = None):
+                 elastic: ElasticModel | None = None, tie: sp.spmatrix | None = None):
         self.mesh = mesh
         self.settings = settings or SolverSettings()
         if method not in ("pcg", "kkt"):
@@ -426,11 +431,13 @@ class NullSpaceSolver:
                               f"{self.settings.preconditioner!r}")
         self.method = method
         basis = sp.csr_matrix(basis)
-        if basis.shape[0] != 3 * mesh.n_nodes:
-            raise SolverError(f"basis must have {3 * mesh.n_nodes} rows, got {basis.shape[0]}")
+        n_unknown = mesh.n_nodes if tie is None else sp.csr_matrix(tie).shape[1]
+        if basis.shape[0] != 3 * n_unknown:
+            raise SolverError(f"basis must have {3 * n_unknown} rows, got {basis.shape[0]}")
         self.elastic = elastic or ElasticModel(mesh, material)
-        free = free_dof_mask(mesh.n_nodes, fixed_nodes)
-        self.prob = ContactProblem(self.elastic, free, self.settings)
+        free = free_dof_mask(n_unknown, fixed_nodes)
+        self.prob = (ContactProblem(self.elastic, free, self.settings) if tie is None else
+                     TiedContactProblem(self.elastic, tie, free, self.settings))
         self.C = basis[self.prob.free]  # (N_f, k): U^T d = C^T d_free since d = 0 elsewhere
         self.S = NullSpaceProjector(self.C)
         self._kkt_C = None
@@ -531,34 +538,6 @@ class TiedContactProblem(ContactProblem):
 
     def _reduced(self, data: np.ndarray) -> sp.csr_matrix:
         return sp.csr_matrix(self.TfT @ self.elastic.matrix(data) @ self.Tf)
-
-
-class TiedNullSpaceSolver(NullSpaceSolver):
-    """``NullSpaceSolver`` over a ``TiedContactProblem``: ``mesh`` has every node, ``T``
-    (n_all, n_ind) ties them to the independent ones, ``basis`` (3 n_ind, k) is the
-    constraint basis on the independent nodes (C^T d = 0) and ``fixed_nodes`` index the
-    independent nodes. ``solve`` takes x_s (n_all, 3) and a warm start d0 (n_ind, 3);
-    its result's x and d are over every node."""
-
-    def __init__(self, mesh: TetMesh, material: Material, basis: sp.spmatrix, T: sp.spmatrix,
-                 fixed_nodes=None, settings: SolverSettings | None = None):
-        self.mesh = mesh
-        self.settings = settings or SolverSettings()
-        if self.settings.preconditioner not in ("schur", "lu", "jacobi"):
-            raise SolverError("preconditioner must be schur | lu | jacobi, got "
-                              f"{self.settings.preconditioner!r}")
-        self.method = "pcg"
-        T = sp.csr_matrix(T)
-        basis = sp.csr_matrix(basis)
-        if basis.shape[0] != 3 * T.shape[1]:
-            raise SolverError(f"basis must have {3 * T.shape[1]} rows, got {basis.shape[0]}")
-        self.elastic = ElasticModel(mesh, material)
-        free = free_dof_mask(T.shape[1], fixed_nodes)
-        self.prob = TiedContactProblem(self.elastic, T, free, self.settings)
-        self.C = basis[self.prob.free]
-        self.S = NullSpaceProjector(self.C)
-        self._kkt_C = None
-        self.linear = LinearSolver(self.settings, self.S, self.C)
 
 
 def solve_nullspace(mesh: TetMesh, material: Material, basis: sp.spmatrix, fixed_nodes,
