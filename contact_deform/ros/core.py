@@ -272,9 +272,11 @@ class NodeCore:
             return True
         return int(k * rate / R) != int((k - 1) * rate / R)
 
-    def step(self, now_ns: int) -> list[tuple[str, bytes]]:
+    def step(self, now_ns: int, clock: bool = False) -> list[tuple[str, bytes]]:
         """One simulation step; returns the (topic, CDR) outputs due, stamped with the sim time
-        of the new state, t0 + steps dt (t0 = now_ns of the first step)."""
+        of the new state, t0 + steps dt (t0 = now_ns of the first step). ``clock``: the step
+        was due on the clock, not on a fresh pose (counted "clock_steps" with the step itself,
+        so a signal that stops the node mid-step leaves the two counts equal)."""
         if self.t0_ns is None:
             self.t0_ns = now_ns
             self._window = (now_ns, 0)
@@ -288,6 +290,8 @@ class NodeCore:
             res = None
         st = self.stats
         st.steps += 1
+        if clock:
+            self.count("clock_steps")
         if res is not None:
             st.step_ms.append(res.step_seconds * 1e3)
             V = np.asarray(res.vertices, dtype=np.float64)

@@ -227,14 +227,12 @@ class ContactDeformNode(Node):
                 if lead_ns:  # a fresh pose, but the simulation is a whole lead ahead
                     core.count("poses_held")
                 return
-        if not lead_ns:
-            core.count("clock_steps")  # due on the clock, no fresh pose
         if self.recorder is not None:
             core.extra_status.update(self.recorder.status())
         self._take_pending()
         if lead_ns and self._gather_ns:
             self._gather()
-        for topic, data in core.step(now):
+        for topic, data in core.step(now, clock=not lead_ns):  # clock: no fresh pose
             self._publish(topic, data, now)
         core.between_steps()  # idle-time work, after the outputs are out
         if self.recorder is not None and self.recorder.error and not self._record_error_logged:
