@@ -37,6 +37,8 @@ from .subspace.weights import biharmonic_weights, handle_graph, skinning_weights
 
 VARIANTS = ("small", "full")
 CONFIG_FILE = "scenes.yaml"
+# Scene.digest format: 2 since session 22 (the weight values left out; format 1 hashed them)
+DIGEST_FORMAT = 2
 
 
 # ---- typed configuration ----------------------------------------------------------------
@@ -103,22 +105,27 @@ class Scene:
 
     def digest(self) -> str:
         """16-hex content hash of mesh, material, subspace, fixed nodes, render surface and
-        skeleton (colliders are not part of it: a field checkpoint records its collider)."""
+        skeleton (colliders are not part of it: a field checkpoint records its collider).
+
+        Format 2 (``DIGEST_FORMAT``): the subspace enters by its handles (kinds, centres, fixed
+        frames) and the shape of its weights, the render surface by its vertices and faces and
+        the shape of its embedding, not by the weight or embedding values. The weights come
+        out of iterative solves (``subspace/weights.py``) and move by up to 2.4e-6 on the duck
+        with the BLAS thread count; the embedding picks one of two tets for a vertex on their
+        shared face by round-off (the same interpolation). Format 1 hashed both: it differed
+        between two runs of the same code on one machine, and refused every shipped duck and
+        hand field on another. Both are functions of what is hashed and of the code."""
         h = hashlib.sha256()
+        h.update(f"scene-digest-{DIGEST_FORMAT}".encode())
         h.update(self.mesh.digest().encode())
         m = self.material
         h.update(np.array([m.young, m.poisson, m.density]).tobytes())
         s = self.subspace
-        W = sp.csr_matrix(s.weights)
-        W.sort_indices()
-        for arr in (s.kinds, np.round(s.centres, 9), W.indptr, W.indices, np.round(W.data, 9),
-                    s.fixed, self.fixed_nodes, np.round(self.surface.vertices, 9),
-                    self.surface.faces):
+        h.update(np.array(s.weights.shape, np.int64).tobytes())
+        for arr in (s.kinds, np.round(s.centres, 9), s.fixed, self.fixed_nodes,
+                    np.round(self.surface.vertices, 9), self.surface.faces):
             h.update(np.ascontiguousarray(arr).tobytes())
-        E = sp.csr_matrix(self.surface.embed)
-        E.sort_indices()
-        for arr in (E.indptr, E.indices, np.round(E.data, 9)):
-            h.update(arr.tobytes())
+        h.update(np.array(self.surface.embed.shape, np.int64).tobytes())
         if self.skeleton is not None:  # FK defines the targets the data is generated for
             sk = self.skeleton
             h.update(",".join(list(sk.names) + list(sk.dof_names)).encode())

@@ -148,3 +148,72 @@ def test_furthest_point_sampling():
     assert list(furthest_point_sampling(pts, 2, initial=[0])) == [1, 3]
     with pytest.raises(SceneError):
         furthest_point_sampling(pts, 6)
+
+
+def test_digest_ignores_round_off_of_weights_and_embedding():
+    """Format 2: the weight and embedding values are left out (they move with the BLAS build:
+    2.4e-6 on the duck's weights between 1 and 2 threads); what they are made from is not."""
+    import copy
+    import dataclasses
+
+    s = build_scene("duck", "small", cache=False)
+    d0 = s.digest()
+    rng = np.random.default_rng(0)
+    sub = copy.copy(s.subspace)
+    W = sp.csr_matrix(s.subspace.weights, copy=True)
+    W.data += 1e-6 * rng.standard_normal(W.nnz)
+    sub.weights = W
+    surf = copy.copy(s.surface)
+    E = sp.csr_matrix(s.surface.embed, copy=True)
+    E.data += 1e-9 * rng.standard_normal(E.nnz)
+    surf.embed = E
+    assert dataclasses.replace(s, subspace=sub, surface=surf).digest() == d0
+    moved = copy.copy(s.subspace)
+    moved.centres = s.subspace.centres + np.array([1e-6, 0.0, 0.0])
+    assert dataclasses.replace(s, subspace=moved).digest() != d0
+    mesh = copy.copy(s.mesh)
+    mesh.nodes = s.mesh.nodes.copy()
+    mesh.nodes[0, 0] += 1e-6
+    assert dataclasses.replace(s, mesh=mesh).digest() != d0
+    softer = dataclasses.replace(s.material, young=0.5 * s.material.young)
+    assert dataclasses.replace(s, material=softer).digest() != d0
+
+
+_DIGEST_SCRIPT = ("from contact_deform.scenes import build_scene\n"
+                  "print(' '.join(build_scene(n, 'small').digest() for n in ('duck', 'hand')))")
+
+
+def test_digest_same_under_another_blas():
+    """The same digests from another BLAS kernel and thread count and without numpy's AVX2
+    loops (format 1 gave another hand digest under OPENBLAS_CORETYPE=Nehalem)."""
+    import os
+    import subprocess
+    import sys
+
+    _needs_skeleton()
+    runs = []
+    for extra in ({"OPENBLAS_NUM_THREADS": "1"},
+                  {"OPENBLAS_NUM_THREADS": "2", "OPENBLAS_CORETYPE": "Nehalem",
+                   "NPY_DISABLE_CPU_FEATURES": "AVX2 FMA3 AVX512F"}):
+        env = {**os.environ, **extra}
+        out = subprocess.run([sys.executable, "-c", _DIGEST_SCRIPT], env=env, check=True,
+                             capture_output=True, text=True).stdout.split()
+        runs.append(out)
+    assert len(runs[0]) == 2 and runs[0] == runs[1]
+    assert runs[0] == [build_scene(n, "small").digest() for n in ("duck", "hand")]
+
+
+def test_shipped_fields_load_for_their_scenes():
+    """Every shipped checkpoint is accepted by the scene built here (the guard that format 1
+    lacked: its duck and hand fields were refused on another machine)."""
+    from contact_deform.field.checkpoint import check_scene, read_checkpoint
+    from contact_deform.paths import models_dir
+
+    pts = sorted(models_dir().glob("*.pt"))
+    assert len(pts) == 6
+    for p in pts:
+        blob = read_checkpoint(p)
+        meta = blob["meta"]
+        scene = build_scene(meta["scene"], meta.get("variant", "full"))
+        check_scene(blob, scene, p)  # raises CheckpointError naming both digests
+        assert meta["collider"] in scene.colliders
