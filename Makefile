@@ -54,14 +54,18 @@ GEN_jelly_star := --scene jelly --collider star --configurations 5 --locations 1
 # 0.569, the best; session 19)
 TRAIN_duck_sphere := --shared-handles --val-by location --frame translation --loss projected --projection nullspace_stiffness --depth-input --direction-input --geometry-input --lr 0.003 --reach-max 0.04 --epochs 200 --width 192 --seed 2
 GEN_duck_sphere := --scene duck --collider sphere --configurations 4 --locations 240 --rotations 1 --depths 2 --jobs 2
-# duck + fingertip: the capsule's orientation matters, so 4 rotations at each of 240 locations on
-# one configuration (1,920 samples, 36 min of FEM on two jobs), the duck + sphere's inputs and
-# projector, and a reach of 60 mm: the capsule's tip is 28 mm from its origin, and 40 mm leaves
-# 0.24 of the targets' norm beyond the field (60 mm: 0.11); 3 hidden layers, the best validation
-# error (0.824; 2 layers: 0.840, 2 layers at 40 mm: 0.831). Held out 0.815 (2 layers 0.881,
-# at 40 mm 0.869; the earlier 3 x 40 x 1 rotation field: 0.998; docs/STATUS.md, session 20)
+# duck + fingertip: the capsule's orientation matters, so 4 rotations at each contact location on
+# one configuration, the duck + sphere's inputs and projector, and a reach of 60 mm: the capsule's
+# tip is 28 mm from its origin, and 40 mm leaves 0.24 of the targets' norm beyond the field
+# (60 mm: 0.11); 3 hidden layers (the best validation error on the coarse targets: 0.824; 2
+# layers: 0.840). The targets are solved on the mesh refined once within 30 mm of the contact
+# (--refine-radius 0.03: an 8 mm capsule on 8.5 mm surface edges is one or two nodes of the
+# simulation mesh), 4 times the cost of a coarse solve, so only the first 60 of the plan's 240
+# locations (--limit 480, 55 min of FEM on two jobs; run again, it would solve the next 480):
+# held out 0.742 against refined targets, where 1,907 coarse samples scored 0.815 against coarse
+# ones (the same held-out states; docs/STATUS.md, sessions 21 and 22)
 TRAIN_duck_fingertip := --shared-handles --val-by location --loss projected --projection nullspace_stiffness --depth-input --direction-input --geometry-input --lr 0.003 --epochs 200 --width 192 --layers 3 --seed 2 --reach-max 0.06
-GEN_duck_fingertip := --scene duck --collider fingertip --configurations 1 --locations 240 --rotations 4 --depths 2 --jobs 2
+GEN_duck_fingertip := --scene duck --collider fingertip --configurations 1 --locations 240 --rotations 4 --depths 2 --refine-radius 0.03 --limit 480 --jobs 2
 TRAIN_hand_cube := --outlier-ratio 3
 GEN_hand_cube := --scene hand --collider cube --configurations 1 --locations 40 --rotations 2 --depths 3
 TRAIN_hand_sphere := --outlier-ratio 3 --reach-max 0.04
