@@ -39,25 +39,23 @@ def _check(where: str, meta: dict, scene, old: str) -> None:
                         f"{old}: left as it is")
 
 
-def restamp_checkpoint(path: Path, scene, old: str) -> dict:
-    """The checkpoint mapping of ``path`` with meta.scene_digest moved from ``old`` to the
-    scene's digest (not written)."""
+def restamp_checkpoint(path: Path, scene, old: str, new: str) -> dict:
+    """The checkpoint mapping of ``path`` with meta.scene_digest moved from ``old`` to
+    ``new``, the scene's digest (not written)."""
     from ..field.checkpoint import read_checkpoint
 
     blob = read_checkpoint(path)
     meta = blob["meta"]
     _check(str(path), meta, scene, old)
-    new = scene.digest()
     blob["meta"] = {**meta, "scene_digest": new, "scene_digest_history": _history(meta, old, new)}
     return blob
 
 
-def restamp_samples(path: Path, scene, old: str) -> dict[str, dict]:
+def restamp_samples(path: Path, scene, old: str, new: str) -> dict[str, dict]:
     """{file name: new content} of a sample directory's meta.json and plan.json."""
     out = {}
     meta = json.loads((path / "meta.json").read_text())
     _check(f"{path}/meta.json", meta, scene, old)
-    new = scene.digest()
     out["meta.json"] = {**meta, "scene_digest": new,
                         "scene_digest_history": _history(meta, old, new)}
     if (path / "plan.json").is_file():
@@ -79,24 +77,26 @@ def main(argv=None) -> int:
     try:
         import torch
 
+        from ..datagen import _write_json
         from ..scenes import build_scene
 
         scene = build_scene(a.scene, a.variant)
+        new = scene.digest()
         todo = []  # everything is checked before anything is written
         for s in a.paths:
             path = Path(s)
             if path.is_dir():
-                todo += [(path / k, v) for k, v in restamp_samples(path, scene, a.old).items()]
+                todo += [(path / k, v) for k, v in restamp_samples(path, scene, a.old, new).items()]
             else:
-                todo.append((path, restamp_checkpoint(path, scene, a.old)))
-        for path, content in todo:
-            tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+                todo.append((path, restamp_checkpoint(path, scene, a.old, new)))
+        for path, content in todo:  # each file replaced atomically
             if path.suffix == ".json":
-                tmp.write_text(json.dumps(content))
+                _write_json(path, content)  # noqa: SLF001 - the generator's own writer
             else:
+                tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
                 torch.save(content, tmp)
-            os.replace(tmp, path)
-            print(f"{path}: scene digest {a.old} -> {scene.digest()}")
+                os.replace(tmp, path)
+            print(f"{path}: scene digest {a.old} -> {new}")
     except ContactDeformError as e:
         print(f"restamp: {e}", file=sys.stderr)
         return 2

@@ -167,7 +167,8 @@ def _edge_keys(e: np.ndarray, n: int) -> np.ndarray:
 
 @dataclass
 class LocalRefinement:
-    """The simulation mesh refined 1:8 in some tets (``refine_local``), the others kept. ``mesh``: every node (the n simulation nodes first, then the midpoints) and tet
+    """The simulation mesh refined 1:8 in some tets (``refine_local``), the others kept.
+    ``mesh``: every node (the n simulation nodes first, then the midpoints) and tet
     (the kept tets, then the children), with the true boundary (a kept tet's face against a
     refined neighbour is not boundary). ``P`` (n_all, n): linear interpolation from the
     simulation nodes. ``T`` (n_all, n_ind): every node from the independent ones
