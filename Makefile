@@ -63,7 +63,9 @@ GEN_duck_sphere := --scene duck --collider sphere --configurations 4 --locations
 # simulation mesh), 4 times the cost of a coarse solve, so only the first 60 of the plan's 240
 # locations (--limit 480, 55 min of FEM on two jobs; run again, it would solve the next 480):
 # held out 0.742 against refined targets, where 1,907 coarse samples scored 0.815 against coarse
-# ones (the same held-out states; docs/STATUS.md, sessions 21 and 22)
+# ones (the same held-out states; docs/STATUS.md, sessions 21 and 22). Three times the data did
+# not help: the first 180 locations (--limit 1440 from empty, 1,371 converged) gave 0.755 / 0.787
+# (seeds 2 / 0), and twice the steps per epoch 0.775 (docs/STATUS.md, session 23)
 TRAIN_duck_fingertip := --shared-handles --val-by location --loss projected --projection nullspace_stiffness --depth-input --direction-input --geometry-input --lr 0.003 --epochs 200 --width 192 --layers 3 --seed 2 --reach-max 0.06
 GEN_duck_fingertip := --scene duck --collider fingertip --configurations 1 --locations 240 --rotations 4 --depths 2 --refine-radius 0.03 --limit 480 --jobs 2
 TRAIN_hand_cube := --outlier-ratio 3
