@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -75,9 +74,8 @@ def main(argv=None) -> int:
     p.add_argument("paths", nargs="+", help="checkpoints (.pt) and sample directories")
     a = p.parse_args(argv)
     try:
-        import torch
-
         from ..datagen import _write_json
+        from ..field.checkpoint import write_blob
         from ..scenes import build_scene
 
         scene = build_scene(a.scene, a.variant)
@@ -93,9 +91,7 @@ def main(argv=None) -> int:
             if path.suffix == ".json":
                 _write_json(path, content)  # noqa: SLF001 - the generator's own writer
             else:
-                tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-                torch.save(content, tmp)
-                os.replace(tmp, path)
+                write_blob(path, content)  # the checkpoint's own atomic writer
             print(f"{path}: scene digest {a.old} -> {new}")
     except ContactDeformError as e:
         print(f"restamp: {e}", file=sys.stderr)

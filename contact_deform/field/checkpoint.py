@@ -51,6 +51,11 @@ def save_checkpoint(path: str | Path, model: torch.nn.Module, config, normalisat
                    for k, v in (arrays or {}).items()},
         "meta": _plain(meta),
     }
+    return write_blob(path, blob)
+
+
+def write_blob(path: str | Path, blob: dict) -> Path:
+    """torch.save ``blob`` to ``path`` atomically (a temporary file, then a rename)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
