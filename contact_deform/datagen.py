@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from .config import from_dict, read_yaml, to_dict
-from .errors import ConfigError, DataError, SceneError
+from .errors import ConfigError, DataError, SceneError, SolverError
 from .field import configurations as cfgs
 from .field import sampling
 from .field.data import append_failed, sample_path, write_meta, write_sample
@@ -94,6 +94,14 @@ class GenerateSettings:
         if self.refine_radius is not None and not float(self.refine_radius) > 0:
             raise ConfigError(f"GenerateSettings.refine_radius: expected a distance > 0 [m] or "
                               f"null, found {self.refine_radius!r}")
+        try:
+            friction = float(solver_settings(self).friction)
+        except SolverError as e:
+            raise ConfigError(f"GenerateSettings.solver: {e}") from e
+        if friction > 0 and self.press_step is None:
+            # friction acts from a press's second load step on (fem/solver.py _solve_path)
+            raise ConfigError("GenerateSettings: solver.friction > 0 needs press_step (each "
+                              "depth reached by a press in load steps)")
 
 
 def _merge(base: dict, over: dict) -> dict:
@@ -351,8 +359,10 @@ def _solve_task(job: dict, report=None) -> list[dict]:
     d = None if job["d0"] is None else np.asarray(job["d0"])
     if d is not None and radius is not None:
         d = solver.lift(d)  # a stored (simulation-node) warm start, on every refined node
-    # the depth that the warm start d was solved at (0: first touch)
+    # the depth that the warm start d was solved at (0: first touch), and its collider pose
+    # (with friction, the press from it starts stuck where that solve left the nodes)
     d_depth = 0.0 if d is None else float(job["depths"][job["m0"] - 1])
+    d_pose = None if d is None else Pose(R, job["translations"][job["m0"] - 1])
     recs: list[dict] = []
     emit = recs.append if report is None else (lambda rec: report([rec]))
     d_free = np.zeros_like(xs) if radius is None else np.zeros((solver.local.mesh.n_nodes, 3))
@@ -377,18 +387,19 @@ def _solve_task(job: dict, report=None) -> list[dict]:
                           _STATE.get("press_step"))
         rec = {"index": idx, "task": job["task"], "depth": job["depths"][m]}
         try:
-            res = solver.solve(xs, collider, path[0] if len(path) == 1 else path, d)
+            res = solver.solve(xs, collider, path[0] if len(path) == 1 else path, d,
+                               d0_pose=d_pose)
             ok = np.all(np.isfinite(res.d)) and np.isfinite(res.residual)
         except Exception as e:  # noqa: BLE001 - recorded in failed.jsonl, never dropped
             res, ok, rec["reason"] = None, False, f"{type(e).__name__}: {e}"
         if not ok:
             rec.setdefault("reason", "non-finite solution")
             rec["status"] = "failed"
-            d, d_depth = None, 0.0  # next depth starts cold
+            d, d_depth, d_pose = None, 0.0, None  # next depth starts cold
             if m in job["pending"]:
                 emit(rec)
             continue
-        d, d_depth = res.d, float(job["depths"][m])
+        d, d_depth, d_pose = res.d, float(job["depths"][m]), pose
         if m in job["pending"]:
             write_sample(out, idx, q=q, R=R, t=pose.t, depth=job["depths"][m],
                          contact_node=job["contact_node"], config_index=job["config_index"],

@@ -127,13 +127,13 @@ def test_failed_solves_are_recorded_skipped_and_retried(tmp_path, monkeypatch):
     real = fem_solver.NullSpaceSolver.solve
     calls = {"n": 0}
 
-    def flaky(self, x_s, collider, pose, d0=None):
+    def flaky(self, x_s, collider, pose, d0=None, d0_pose=None):
         if np.linalg.norm(pose.t - x_s.mean(axis=0)) > 1.0:  # the no-contact relaxation
-            return real(self, x_s, collider, pose, d0)
+            return real(self, x_s, collider, pose, d0, d0_pose)
         calls["n"] += 1
         if calls["n"] == 2:
             raise fem_solver.SolverError("injected failure")
-        return real(self, x_s, collider, pose, d0)
+        return real(self, x_s, collider, pose, d0, d0_pose)
 
     monkeypatch.setattr(fem_solver.NullSpaceSolver, "solve", flaky)
     one = _settings(configurations=1)  # 4 samples, no candidate pushes

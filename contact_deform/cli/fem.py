@@ -55,6 +55,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--full", action="store_true", help="plain full-space FEM (no null space)")
     p.add_argument("--refine", type=int, default=0, metavar="N",
                    help="also solve on the mesh refined 1:8 N times (mesh convergence)")
+    p.add_argument("--neighbours", type=float, default=None, metavar="RHO",
+                   help="--data: also press at 4 poses +-RHO [m] along the tangent plane and "
+                        "continue each back to the sample's pose (is the target a function "
+                        "of the pose? fem/neighbours.py)")
     p.add_argument("--out", required=True, help="output .npz (--data: output .json)")
     p.add_argument("--picture", default=None, help="output .png (surface coloured by |d|)")
     return p
@@ -130,12 +134,15 @@ def _check_args(args) -> None:
         if args.full or args.picture:
             raise ConfigError("--data solves stored null-space samples: --full and --picture "
                               "do not apply")
+        if args.neighbours is not None and not args.neighbours > 0:
+            raise ConfigError(f"--neighbours must be a shift > 0 [m], got {args.neighbours}")
         if not str(args.out).endswith(".json"):
             raise ConfigError(f"--data writes a .json summary: --out must end in .json, got "
                               f"{args.out!r}")
         return
-    if args.index:
-        raise ConfigError("--index needs --data DIR")
+    for flag, given in (("--index", args.index), ("--neighbours", args.neighbours is not None)):
+        if given:
+            raise ConfigError(f"{flag} needs --data DIR")
     for flag in ("scene", "collider"):
         if getattr(args, flag) is None:
             raise ConfigError(f"--{flag} is required (unless --data)")
@@ -234,6 +241,8 @@ def _stored(args) -> int:
     from pathlib import Path
 
     from ..datagen import solver_for
+    from ..fem.contact import surface_normals
+    from ..fem.neighbours import check_sample, summary as neighbour_summary
     from ..fem.refine import RefinedSolver, relative_difference
     from ..field.data import SampleSet
     from ..heldout import (cold_press, heldout_press_step, load_steps, refined_contact,
@@ -258,13 +267,14 @@ def _stored(args) -> int:
     refined = (RefinedSolver(scene.mesh, scene.material, scene.subspace.basis,
                              scene.fixed_nodes, settings, args.refine) if args.refine else None)
     free: dict = {}
-    records, ok = [], True
+    records, checks, ok = [], [], True
     for k in args.index:
         s = ss.load(int(k))
         R = np.asarray(s["R"], np.float64)
         load, d0 = cold_press(s, normals, step)
         x_s = scene.subspace.deform(s["q"])
-        res = solver(s["contact_node"]).solve(x_s, col, load, d0)
+        sample_solver = solver(s["contact_node"])
+        res = sample_solver.solve(x_s, col, load, d0)
         d_res = res.d[:scene.mesh.n_nodes]  # at the simulation nodes
         d_free = np.zeros_like(x_s) if d0 is None else d0
         gt = stored_displacement(s)
@@ -286,6 +296,15 @@ def _stored(args) -> int:
                        resolve_difference_from_refined=relative_difference(
                            d_ref @ R, (d_res - d_free) @ R))
             ok &= bool(ref.converged)
+        if args.neighbours is not None:
+            nrm = normals.get(int(s.get("task", -1)))
+            if nrm is None:  # a set solved in one load step: the surface normal there
+                nrm = surface_normals(x_s, scene.mesh.faces)[int(s["contact_node"])]
+            chk = check_sample(sample_solver, x_s, col, load, d0, nrm, args.neighbours,
+                               scene.mesh.n_nodes, base=res,
+                               continued=not settings.friction > 0)
+            checks.append(chk)
+            rec["neighbours"] = chk.to_dict()
         ok &= bool(res.converged)
         records.append(rec)
         print(json.dumps(rec), flush=True)
@@ -293,6 +312,18 @@ def _stored(args) -> int:
                "collider": meta["collider"], "press_step": step, "refine": args.refine,
                "refine_radius": radius,
                "samples": records}
+    if checks:
+        summary["neighbours"] = neighbour_summary(checks)
+        nb = summary["neighbours"]
+        text = (f"neighbours at +-{args.neighbours * 1e3:.3g} mm: median difference "
+                f"{nb['neighbour_difference_median']:.3f} (max "
+                f"{nb['neighbour_difference_max']:.3f})")
+        if nb["continued"]:
+            text += (f"; {nb['samples_with_other_equilibria']} of {nb['samples']} samples have "
+                     f"another equilibrium at their pose "
+                     f"({nb['samples_with_lower_energy_equilibria']} of lower energy), median "
+                     f"distance {nb['other_equilibrium_distance_median']:.3f}")
+        print(text)
     if args.refine:
         summary["target_difference_from_refined_mean"] = float(np.mean(
             [r["target_difference_from_refined"] for r in records]))

@@ -40,6 +40,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="solve each task on the mesh refined once within this distance [m] of "
                         "its contact node (the ground truth resolved at the contact; default: "
                         "the simulation mesh)")
+    p.add_argument("--friction", type=float, metavar="MU",
+                   help="Coulomb friction of the contact (the solver's friction; lagged as in "
+                        "IPC, fem/contact.py; needs --press-step; default: frictionless)")
     p.add_argument("--jobs", type=int, help="worker processes")
     p.add_argument("--seed", type=int, help="seed of the plan")
     p.add_argument("--skip-configurations", type=int,
@@ -63,7 +66,8 @@ def main(argv=None) -> int:
             "rotations": a.rotations, "depths": a.depths, "max_depth": a.max_depth,
             "press_step": a.press_step, "refine_radius": a.refine_radius,
             "jobs": a.jobs, "seed": a.seed, "skip_configurations": a.skip_configurations,
-            "skip_locations": a.skip_locations, "skip_rotations": a.skip_rotations},
+            "skip_locations": a.skip_locations, "skip_rotations": a.skip_rotations,
+            "solver": None if a.friction is None else {"friction": a.friction}},
             config=a.config)
         summary = generate(a.scene, a.collider, a.out, a.variant, settings, limit=a.limit,
                            retry_failed=a.retry_failed, progress=not a.no_progress)

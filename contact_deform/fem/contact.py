@@ -163,3 +163,110 @@ def contact_pose(collider: Collider, point, normal, depth: float, R=None) -> Pos
             hi = mid
     t_surf = 0.5 * (lo + hi)
     return Pose(R, np.asarray(point, dtype=np.float64) - depth * n + t_surf * n)
+
+
+# ---- friction ---------------------------------------------------------------------------
+# Our addition (the paper's text names no contact model beyond the collider's signed
+# distance): frictionless contact of the 8 mm fingertip capsule on the duck has several
+# equilibria at one pose, and a press from first touch lands on one or another between
+# poses 0.5 mm apart (docs/STATUS.md, session 24; fem/neighbours.py), so the ground truth is
+# no function of the pose there. Coulomb friction holds the nodes under the collider where a
+# press puts them. Lagged, smoothed friction in the manner of IPC (Li et al. 2020, Sec. 5):
+# over one load step the normal force lam_i and the tangent basis T_i are those of the
+# previous iterate (``friction_lags`` re-lags per step), so the friction is a potential
+#     D(x) = mu sum_i lam_i f0(|T_i^T (x_i - y_i)|)
+# with y_i the node's position at the end of the previous step carried with the collider
+# (the point of the collider it touched: pure stick gives zero slip) and f0 the C1 smoothed
+# |s|: s^2/eps - s^3/(3 eps^2) + eps/3 below a slip eps, |s| above.
+
+
+def friction_profile(s: np.ndarray, eps: float):
+    """f0, f1 = f0', f1 / s of the smoothed slip magnitude s (k,) >= 0 [m] (IPC's f0 and
+    f1 with eps_v h replaced by a slip eps [m]): f1 = 2 s/eps - s^2/eps^2 below eps, 1 above."""
+    lo = s < eps
+    f0 = np.where(lo, s * s / eps - s ** 3 / (3 * eps * eps) + eps / 3, s)
+    f1 = np.where(lo, 2 * s / eps - s * s / (eps * eps), 1.0)
+    f1_s = np.where(lo, 2 / eps - s / (eps * eps), 1.0 / np.maximum(s, 1e-300))
+    return f0, f1, f1_s
+
+
+def tangent_bases(normals: np.ndarray) -> np.ndarray:
+    """(k, 3, 2) orthonormal bases of the planes normal to the unit normals (k, 3)."""
+    n = np.asarray(normals, np.float64).reshape(-1, 3)
+    a = np.where(np.abs(n[:, [0]]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    e1 = np.cross(n, a)
+    e1 /= np.maximum(np.linalg.norm(e1, axis=1), 1e-300)[:, None]
+    return np.stack([e1, np.cross(n, e1)], axis=2)
+
+
+class FrictionalContact:
+    """A ``PenaltyContact`` plus the lagged friction potential D (section comment above):
+    y (k, 3) the points' stick positions [m], lam (k,) their lagged normal forces [N], T
+    (k, 3, 2) their lagged tangent bases, mu the Coulomb coefficient, eps the smoothing slip
+    [m]. Same interface as PenaltyContact (energy, gradient, forces, all_terms): the
+    friction's Hessian blocks (3x3 per point) are PSD (the slip-direction term of |s| kept,
+    the negative one of f0 below eps dropped), in both the Gauss-Newton and the full blocks."""
+
+    def __init__(self, penalty: PenaltyContact, y, lam, T, mu: float, eps: float):
+        self.penalty = penalty
+        self.pose = penalty.pose
+        self.y = np.asarray(y, np.float64).reshape(-1, 3)
+        self.lam = np.asarray(lam, np.float64).reshape(-1)
+        self.T = np.asarray(T, np.float64).reshape(-1, 3, 2)
+        self.mu, self.eps = float(mu), float(eps)
+        if not (self.mu >= 0 and self.eps > 0):
+            raise ValueError(f"friction needs mu >= 0 and a slip eps > 0, got {mu}, {eps}")
+        self.on = np.flatnonzero(self.lam > 0)  # points touching at the lag
+
+    def friction_terms(self, x: np.ndarray):
+        """(D, g (k, 3), H (k, 3, 3)) of the friction potential at the points x (k, 3)."""
+        x = np.asarray(x, np.float64).reshape(-1, 3)
+        g = np.zeros_like(x)
+        H = np.zeros((len(x), 3, 3))
+        i = self.on
+        if not len(i):
+            return 0.0, g, H
+        Ti = self.T[i]
+        u = np.einsum("kia,ki->ka", Ti, x[i] - self.y[i])  # (m, 2) slip in the tangent plane
+        s = np.linalg.norm(u, axis=1)
+        f0, _, f1_s = friction_profile(s, self.eps)
+        w = self.mu * self.lam[i]
+        g[i] = np.einsum("kia,ka->ki", Ti, (w * f1_s)[:, None] * u)
+        H2 = (w * f1_s)[:, None, None] * np.eye(2)[None]
+        big = s >= self.eps  # |s| itself: curvature only across the slip direction
+        if np.any(big):
+            uh = u[big] / s[big, None]
+            H2[big] -= (w * f1_s)[big, None, None] * uh[:, :, None] * uh[:, None, :]
+        H[i] = np.einsum("kia,kab,kjb->kij", Ti, H2, Ti)
+        return float(w @ f0), g, H
+
+    def evaluate(self, x):
+        return self.penalty.evaluate(x)
+
+    def energy(self, x: np.ndarray) -> float:
+        return self.penalty.energy(x) + self.friction_terms(x)[0]
+
+    def gradient(self, x: np.ndarray) -> np.ndarray:
+        return self.penalty.gradient(x) + self.friction_terms(x)[1]
+
+    def forces(self, x: np.ndarray) -> np.ndarray:
+        return -self.gradient(x)
+
+    def all_terms(self, x: np.ndarray):
+        E, g, H, H_full, pen = self.penalty.all_terms(x)
+        D, gf, Hf = self.friction_terms(x)
+        return E + D, g + gf, H + Hf, H_full + Hf, pen
+
+
+def lagged_friction(penalty: PenaltyContact, x_end: np.ndarray, pose_end: Pose,
+                    x_lag: np.ndarray, mu: float, eps: float) -> FrictionalContact:
+    """The friction of one load step at ``penalty``'s pose: stick positions from the points'
+    positions ``x_end`` (k, 3) at the end of the previous step, whose collider pose was
+    ``pose_end``, carried with the collider to this pose; normal forces and tangent bases
+    from the penalty at ``x_lag`` (k, 3) (the step's start, or its last iterate when
+    re-lagged)."""
+    x_end = np.asarray(x_end, np.float64).reshape(-1, 3)
+    y = (x_end - pose_end.t) @ pose_end.R @ penalty.pose.R.T + penalty.pose.t
+    _, n, _ = penalty.evaluate(x_lag)
+    lam = np.linalg.norm(penalty.gradient(x_lag), axis=1)
+    return FrictionalContact(penalty, y, lam, tangent_bases(n), mu, eps)

@@ -138,8 +138,8 @@ class RefinedSolver:
         pr = self.problem
         self.solver = NullSpaceSolver(pr.mesh, material, pr.basis, pr.fixed_nodes, settings)
 
-    def solve(self, x_s: np.ndarray, collider, pose, d0=None):
-        return self.solver.solve(self.problem.lift(x_s), collider, pose, d0)
+    def solve(self, x_s: np.ndarray, collider, pose, d0=None, d0_pose=None):
+        return self.solver.solve(self.problem.lift(x_s), collider, pose, d0, d0_pose)
 
     def free_relaxation(self, x_s: np.ndarray, collider):
         from .solver import far_pose
@@ -292,8 +292,8 @@ class LocalRefinedSolver:
             d0 = self.lift(d0)
         return d0[self.local.independent]
 
-    def solve(self, x_s: np.ndarray, collider, pose, d0=None):
-        return self.solver.solve(self.lift(x_s), collider, pose, self._warm(d0))
+    def solve(self, x_s: np.ndarray, collider, pose, d0=None, d0_pose=None):
+        return self.solver.solve(self.lift(x_s), collider, pose, self._warm(d0), d0_pose)
 
     def free_relaxation(self, x_s: np.ndarray, collider):
         from .solver import far_pose

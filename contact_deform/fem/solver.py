@@ -47,7 +47,7 @@ from ..colliders import Collider
 from ..errors import SolverError
 from ..geometry import Pose
 from ..mesh import TetMesh
-from .contact import PenaltyContact, surface_areas
+from .contact import PenaltyContact, lagged_friction, surface_areas
 from .elastic import ElasticModel
 from .material import Material
 from .pcg import (BlockJacobiPreconditioner, LUPreconditioner, NullSpaceProjector,
@@ -86,6 +86,20 @@ class SolverSettings:
     ls_shrink: float = 0.5
     ls_max: int = 40
     ls_expand: int = 6  # step doublings tried after a PSD step met negative curvature
+    # Coulomb friction (contact.py, "friction": lagged and smoothed as in IPC, Li et al.
+    # 2020; our addition). 0: frictionless (every shipped data set). It acts from the
+    # second step of a load path on (or from the first, given the warm start's own pose:
+    # ``NullSpaceSolver.solve(d0_pose=)``), so a press needs several steps.
+    friction: float = 0.0  # mu
+    friction_slip: float = 5e-5  # [m] slip below which friction acts as a spring (IPC eps_v h)
+    friction_lags: int = 2  # solves per load step, the normal forces re-lagged between them
+
+    def __post_init__(self) -> None:
+        if not (float(self.friction) >= 0 and float(self.friction_slip) > 0
+                and int(self.friction_lags) >= 1):
+            raise SolverError(f"SolverSettings: friction must be >= 0, friction_slip > 0 [m] "
+                              f"and friction_lags >= 1, found {self.friction!r}, "
+                              f"{self.friction_slip!r}, {self.friction_lags!r}")
 
 
 @dataclass
@@ -376,6 +390,34 @@ def _as_path(collider, pose, x_surface, settings) -> list[Pose]:
     return list(pose)
 
 
+def _solve_path(prob: ContactProblem, d: np.ndarray, path: list, collider, x_base, linear,
+                project, s: SolverSettings, start_pose: Pose | None = None):
+    """Newton at each pose of a load path, warm-started from the previous one. With
+    friction, every step after the first (every step, given ``start_pose``: the collider
+    pose at which the start d is an equilibrium) carries the lagged friction of
+    contact.py: stick positions from the previous step's end, normal forces from the
+    step's start, then re-lagged from its solution (``friction_lags`` solves in all).
+    Returns (d, stats of the last solve with iterations and CG summed)."""
+    total_it = total_cg = 0
+    end = None if start_pose is None else (prob.positions(d)[prob.contact_nodes], start_pose)
+    for p in path:
+        prob.set_contact(x_base, collider, p)
+        penalty = prob.contact
+        frictional = s.friction > 0 and end is not None
+        for _ in range(int(s.friction_lags) if frictional else 1):
+            if frictional:
+                prob.contact = lagged_friction(penalty, end[0], end[1],
+                                               prob.positions(d)[prob.contact_nodes],
+                                               s.friction, s.friction_slip)
+            d, st = _newton(prob, d, linear, project, s)
+            total_it += st["iterations"]
+            total_cg += st["cg"]
+        if s.friction > 0:
+            end = (prob.positions(d)[prob.contact_nodes], p)
+    st.update(iterations=total_it, cg=total_cg)
+    return d, st
+
+
 @kernels.numpy_only
 def solve_full(mesh: TetMesh, material: Material, collider: Collider, pose,
                fixed_nodes=None, settings: SolverSettings | None = None, x0=None,
@@ -394,13 +436,8 @@ def solve_full(mesh: TetMesh, material: Material, collider: Collider, pose,
     x_base = mesh.nodes if x0 is None else np.asarray(x0, dtype=np.float64).reshape(-1, 3)
     d = np.zeros(prob.n_free)
     lin = LinearSolver(s)
-    total_it = total_cg = 0
-    for p in _as_path(collider, pose, mesh.nodes[mesh.surface_nodes], s):
-        prob.set_contact(x_base, collider, p)
-        d, st = _newton(prob, d, lin, lambda v: v, s)
-        total_it += st["iterations"]
-        total_cg += st["cg"]
-    st.update(iterations=total_it, cg=total_cg)
+    d, st = _solve_path(prob, d, _as_path(collider, pose, mesh.nodes[mesh.surface_nodes], s),
+                        collider, x_base, lin, lambda v: v, s)
     res = _result(prob, d, st, t0, lin.factorizations)
     res.d = res.x - mesh.nodes  # full solve: displacement from the rest shape
     return res
@@ -462,9 +499,12 @@ class NullSpaceSolver:
         return p, 0
 
     @kernels.numpy_only
-    def solve(self, x_s: np.ndarray, collider: Collider, pose, d0=None) -> FemResult:
+    def solve(self, x_s: np.ndarray, collider: Collider, pose, d0=None,
+              d0_pose: Pose | None = None) -> FemResult:
         """x_s: (n, 3) subspace positions (world); pose: a Pose or a load path of poses;
-        d0: (n, 3) warm start (projected into the null space). Returns the last result."""
+        d0: (n, 3) warm start (projected into the null space); d0_pose: the collider pose
+        at which d0 is an equilibrium (with friction: the first step's stick positions and
+        forces come from it; None: the first step is frictionless). Returns the last result."""
         t0 = time.perf_counter()
         prob = self.prob
         x_s = np.asarray(x_s, dtype=np.float64).reshape(-1, 3)
@@ -472,13 +512,11 @@ class NullSpaceSolver:
             self.S(np.asarray(d0, dtype=np.float64).ravel()[prob.free])
         f0 = self.linear.factorizations
         lin = self.linear if self.method == "pcg" else self._kkt_solve
-        total_it = total_cg = 0
-        for p in _as_path(collider, pose, x_s[self.mesh.surface_nodes], self.settings):
-            prob.set_contact(x_s, collider, p)
-            d, st = _newton(prob, d, lin, self.S, self.settings)
-            total_it += st["iterations"]
-            total_cg += st["cg"]
-        st.update(iterations=total_it, cg=total_cg)
+        if d0_pose is not None:
+            prob.x_base = np.asarray(x_s, dtype=np.float64).reshape(prob.n, 3)  # start's x
+        d, st = _solve_path(prob, d, _as_path(collider, pose, x_s[self.mesh.surface_nodes],
+                                              self.settings),
+                            collider, x_s, lin, self.S, self.settings, d0_pose)
         return _result(prob, d, st, t0, self.linear.factorizations - f0, self.S.violation(d))
 
     def solve_sequence(self, x_s: np.ndarray, collider: Collider, poses: Sequence[Pose],
