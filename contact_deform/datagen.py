@@ -99,7 +99,8 @@ class GenerateSettings:
         except SolverError as e:
             raise ConfigError(f"GenerateSettings.solver: {e}") from e
         if friction > 0 and self.press_step is None:
-            # friction acts from a press's second load step on (fem/solver.py _solve_path)
+            # a frictional target is that of a press that follows the collider in steps
+            # (fem/solver.py _solve_path), not of a depth reached in one step
             raise ConfigError("GenerateSettings: solver.friction > 0 needs press_step (each "
                               "depth reached by a press in load steps)")
 

@@ -126,8 +126,7 @@ def test_settings_refuse_bad_friction():
 def test_sphere_sliding_on_a_block_sticks_with_friction_and_slips_without():
     """A block (fixed at the bottom) pressed 6 cm by a sphere, then the sphere slid 10 cm
     along x in 4 steps: frictionless, the nodes under it stay put along x; with mu = 5 they
-    are carried along (stick: most of the 10 cm); mu = 0.3 in between. Without friction the
-    first steps (the press) are the same solve with or without it."""
+    are carried along (stick: most of the 10 cm); mu = 0.3 in between."""
     mesh = box_tet_mesh([0, 0, 0], [1.0, 1.0, 0.5], (6, 6, 3))
     fixed = np.flatnonzero(mesh.nodes[:, 2] < 1e-9)
     press = [Pose(np.eye(3), [0.5, 0.5, 0.8 - dd]) for dd in (0.02, 0.04, 0.06)]
@@ -141,7 +140,11 @@ def test_sphere_sliding_on_a_block_sticks_with_friction_and_slips_without():
     assert abs(ux[0.0]) < 0.01
     assert ux[5.0] > 0.08
     assert 0.01 < ux[0.3] < ux[5.0]
-    # one pose, one step: no previous step, so no friction
-    one = [solve_full(mesh, MAT, Sphere(0.3), press[-1], fixed,
-                      SolverSettings(newton_rtol=1e-9, friction=mu)) for mu in (0.0, 1.0)]
-    np.testing.assert_allclose(one[0].d, one[1].d, atol=1e-12)
+    # one pose, one step: the points stick where they start (no collider motion to carry
+    # them), so friction acts in the first step too; a vanishing mu changes nothing
+    one = {mu: solve_full(mesh, MAT, Sphere(0.3), press[-1], fixed,
+                          SolverSettings(newton_rtol=1e-9, friction=mu, friction_slip=1e-4))
+           for mu in (0.0, 1e-12, 5.0)}
+    assert all(r.converged for r in one.values())
+    np.testing.assert_allclose(one[1e-12].d, one[0.0].d, atol=1e-9)
+    assert np.linalg.norm(one[5.0].d - one[0.0].d) > 0.01 * np.linalg.norm(one[0.0].d)

@@ -176,7 +176,8 @@ def contact_pose(collider: Collider, point, normal, depth: float, R=None) -> Pos
 # previous iterate (``friction_lags`` re-lags per step), so the friction is a potential
 #     D(x) = mu sum_i lam_i f0(|T_i^T (x_i - y_i)|)
 # with y_i the node's position at the end of the previous step carried with the collider
-# (the point of the collider it touched: pure stick gives zero slip) and f0 the C1 smoothed
+# (the point of the collider it touched: pure stick gives zero slip; in a solve's first step
+# its starting position, fem/solver.py _solve_path) and f0 the C1 smoothed
 # |s|: s^2/eps - s^3/(3 eps^2) + eps/3 below a slip eps, |s| above.
 
 

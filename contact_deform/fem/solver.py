@@ -87,9 +87,9 @@ class SolverSettings:
     ls_max: int = 40
     ls_expand: int = 6  # step doublings tried after a PSD step met negative curvature
     # Coulomb friction (contact.py, "friction": lagged and smoothed as in IPC, Li et al.
-    # 2020; our addition). 0: frictionless (every shipped data set). It acts from the
-    # second step of a load path on (or from the first, given the warm start's own pose:
-    # ``NullSpaceSolver.solve(d0_pose=)``), so a press needs several steps.
+    # 2020; our addition). 0: frictionless (every shipped data set). The points stick where
+    # the solve starts them (``NullSpaceSolver.solve(d0_pose=)`` carries them with the
+    # collider from the warm start's own pose), so a press in steps follows the collider.
     friction: float = 0.0  # mu
     friction_slip: float = 5e-5  # [m] slip below which friction acts as a spring (IPC eps_v h)
     friction_lags: int = 2  # solves per load step, the normal forces re-lagged between them
@@ -393,13 +393,18 @@ def _as_path(collider, pose, x_surface, settings) -> list[Pose]:
 def _solve_path(prob: ContactProblem, d: np.ndarray, path: list, collider, x_base, linear,
                 project, s: SolverSettings, start_pose: Pose | None = None):
     """Newton at each pose of a load path, warm-started from the previous one. With
-    friction, every step after the first (every step, given ``start_pose``: the collider
-    pose at which the start d is an equilibrium) carries the lagged friction of
-    contact.py: stick positions from the previous step's end, normal forces from the
-    step's start, then re-lagged from its solution (``friction_lags`` solves in all).
+    friction every step carries the lagged friction of contact.py: stick positions from the
+    previous step's end carried with the collider (for the first step: the start d's
+    positions, carried from ``start_pose``, the collider pose at which d is an equilibrium,
+    or held where they are when it is None: a press from first touch), normal forces from
+    the step's start, then re-lagged from its solution (``friction_lags`` solves in all).
     Returns (d, stats of the last solve with iterations and CG summed)."""
     total_it = total_cg = 0
-    end = None if start_pose is None else (prob.positions(d)[prob.contact_nodes], start_pose)
+    prob.x_base = np.asarray(x_base, dtype=np.float64).reshape(prob.n, 3)
+    end = None
+    if s.friction > 0:
+        end = (prob.positions(d)[prob.contact_nodes],
+               path[0] if start_pose is None else start_pose)
     for p in path:
         prob.set_contact(x_base, collider, p)
         penalty = prob.contact
@@ -503,8 +508,9 @@ class NullSpaceSolver:
               d0_pose: Pose | None = None) -> FemResult:
         """x_s: (n, 3) subspace positions (world); pose: a Pose or a load path of poses;
         d0: (n, 3) warm start (projected into the null space); d0_pose: the collider pose
-        at which d0 is an equilibrium (with friction: the first step's stick positions and
-        forces come from it; None: the first step is frictionless). Returns the last result."""
+        at which d0 is an equilibrium (with friction the points start stuck at x_s + d0,
+        carried with the collider from d0_pose; None: held where they are). Returns the
+        last result."""
         t0 = time.perf_counter()
         prob = self.prob
         x_s = np.asarray(x_s, dtype=np.float64).reshape(-1, 3)
@@ -512,8 +518,6 @@ class NullSpaceSolver:
             self.S(np.asarray(d0, dtype=np.float64).ravel()[prob.free])
         f0 = self.linear.factorizations
         lin = self.linear if self.method == "pcg" else self._kkt_solve
-        if d0_pose is not None:
-            prob.x_base = np.asarray(x_s, dtype=np.float64).reshape(prob.n, 3)  # start's x
         d, st = _solve_path(prob, d, _as_path(collider, pose, x_s[self.mesh.surface_nodes],
                                               self.settings),
                             collider, x_s, lin, self.S, self.settings, d0_pose)
