@@ -472,8 +472,8 @@ def fem_inprocess(inp: Inputs, k: int) -> dict | None:
     if k <= 0:
         return None
     from .datagen import solver_for
-    from .heldout import (cold_press, load_steps, set_solver_settings, stored_displacement,
-                          task_normals)
+    from .heldout import (cold_press, cold_start, load_steps, set_solver_settings,
+                          stored_displacement, task_normals)
 
     scene = inp.scene
     meta = SampleSet(inp.heldout_dir).meta
@@ -488,8 +488,10 @@ def fem_inprocess(inp: Inputs, k: int) -> dict | None:
     for s in inp.heldout[:k]:
         load, d0 = cold_press(s, normals, step)
         sol = solver(s["contact_node"])
+        x_s = scene.subspace.deform(s["q"])
+        d0 = cold_start(sol, x_s, col, d0)  # (not timed: the configuration's, not the contact's)
         t0 = time.perf_counter()
-        res = sol.solve(scene.subspace.deform(s["q"]), col, load, d0)
+        res = sol.solve(x_s, col, load, d0)
         ms.append((time.perf_counter() - t0) * 1e3)
         steps.append(load_steps(load))
         gt = stored_displacement(s)

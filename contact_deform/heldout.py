@@ -124,6 +124,18 @@ def cold_press(sample: dict, normals: dict, step: float | None):
     return (path[0] if len(path) == 1 else path), d0
 
 
+def cold_start(solver, x_s: np.ndarray, collider, d0):
+    """The start the generator gave a sample's task, for ``cold_press``'s d0: on a locally
+    refined mesh (a ``LocalRefinedSolver``, ``datagen.solver_for``) a deformed
+    configuration's free relaxation solved on that mesh, as ``datagen._task_free_relaxation``
+    (the stored r_free is its value at the simulation nodes only, and lifted it is another
+    start: with friction the points stick where the solve starts them); else d0 itself."""
+    if d0 is None or not hasattr(solver, "local"):
+        return d0
+    res = solver.free_relaxation(x_s, collider)
+    return res.d if res.converged and np.all(np.isfinite(res.d)) else d0
+
+
 def refined_contact(solver, scene, collider, sample: dict, normals: dict, step, free: dict):
     """A stored sample solved again cold (``cold_press``) by ``solver``, a
     ``fem.refine.RefinedSolver``: (its contact part (n, 3) at the simulation nodes, world,

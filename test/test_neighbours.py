@@ -166,3 +166,28 @@ def test_frictional_set_generates_resolves_and_is_checked_without_continuation(t
                                  "--out", str(tmp_path / "x")]) == 2
     assert gen_main(args + ["--friction", "-1", "--out", str(tmp_path / "y")]) == 2
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+def test_refined_frictional_set_of_a_deformed_configuration_solves_again_onto_its_targets(tmp_path):
+    """On a locally refined set the generator starts a deformed configuration's task from
+    its free relaxation on the refined mesh; with friction the points stick where a solve
+    starts them, so contact-deform-fem --data must start there too (heldout.cold_start), not
+    from the stored r_free lifted from the simulation nodes."""
+    from contact_deform.cli.fem import main as fem_main
+    from contact_deform.cli.generate import main as gen_main
+    from contact_deform.field.data import SampleSet
+
+    out = tmp_path / "rf"
+    assert gen_main(["--scene", "jelly", "--variant", "small", "--collider", "sphere",
+                     "--configurations", "2", "--locations", "1", "--rotations", "1",
+                     "--depths", "1", "--max-depth", "0.008", "--press-step", "0.002",
+                     "--refine-radius", "0.02", "--friction", "1.0", "--no-progress",
+                     "--out", str(out)]) == 0
+    ss = SampleSet(out)
+    deformed = [int(i) for i in ss.indices() if np.any(ss.load(int(i))["r_free"])]
+    assert deformed
+    js = tmp_path / "again.json"
+    assert fem_main(["--data", str(out), "--index"] + [str(int(i)) for i in ss.indices()]
+                    + ["--out", str(js)]) == 0
+    for rec in json.loads(js.read_text())["samples"]:
+        assert rec["difference_from_stored"] < 1e-4, rec

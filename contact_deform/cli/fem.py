@@ -245,8 +245,9 @@ def _stored(args) -> int:
     from ..fem.neighbours import check_sample, summary as neighbour_summary
     from ..fem.refine import RefinedSolver, relative_difference
     from ..field.data import SampleSet
-    from ..heldout import (cold_press, heldout_press_step, load_steps, refined_contact,
-                           set_solver_settings, stored_displacement, task_normals)
+    from ..heldout import (cold_press, cold_start, heldout_press_step, load_steps,
+                           refined_contact, set_solver_settings, stored_displacement,
+                           task_normals)
     from ..scenes import build_scene
 
     ss = SampleSet(args.data)
@@ -274,9 +275,10 @@ def _stored(args) -> int:
         load, d0 = cold_press(s, normals, step)
         x_s = scene.subspace.deform(s["q"])
         sample_solver = solver(s["contact_node"])
+        d0 = cold_start(sample_solver, x_s, col, d0)  # a refined set: its own free relaxation
         res = sample_solver.solve(x_s, col, load, d0)
         d_res = res.d[:scene.mesh.n_nodes]  # at the simulation nodes
-        d_free = np.zeros_like(x_s) if d0 is None else d0
+        d_free = np.zeros_like(x_s) if d0 is None else np.asarray(d0)[:scene.mesh.n_nodes]
         gt = stored_displacement(s)
         r_stored = np.asarray(s["r"], np.float64)
         rec = {"index": int(k), "depth": float(s["depth"]), "load_steps": load_steps(load),
