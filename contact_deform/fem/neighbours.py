@@ -15,7 +15,7 @@ this module does (our addition), for one solved sample:
 
 Where the target is a smooth function of the pose, the neighbours differ from the press by
 O(rho) (about twice as much at 2 rho) and every continued solve lands on the press's own
-equilibrium. ``NeighbourCheck.summary`` turns the measures into figures; ``contact-deform-fem
+equilibrium. ``summary`` turns several samples' measures into figures; ``contact-deform-fem
 --data DIR --index K ... --neighbours RHO`` runs it on stored samples.
 """
 from __future__ import annotations
@@ -107,9 +107,9 @@ def check_sample(solver, x_s: np.ndarray, collider, load, d0, normal, rho: float
     sample was made (``base``: that solve's FemResult, if already done), ``normal`` the
     press direction (or the surface normal) at the contact, ``rho`` [m] the shift, ``n_sim``
     the simulation nodes (the first rows of a refined solver's d). ``continued`` False
-    skips step 3: with friction a solve at the pose from a neighbour's equilibrium is a
-    frictionless one (or, stuck, a drag from the neighbour's pose): no test of the press's
-    uniqueness."""
+    skips step 3: with friction a solve at the pose from a neighbour's equilibrium starts
+    with the points stuck where that equilibrium left them, so it is another load history,
+    no test of the press's uniqueness."""
     if not rho > 0:
         raise ValueError(f"neighbour shift rho must be > 0 m, got {rho!r}")
     if base is None:
@@ -141,17 +141,16 @@ def summary(checks: list[NeighbourCheck]) -> dict:
     if not checks:
         return {}
     nb = np.concatenate([c.neighbour_difference for c in checks])
+    out = dict(samples=len(checks), rho=checks[0].rho,
+               continued=any(c.continued_distance for c in checks),
+               neighbour_difference_median=float(np.median(nb)),
+               neighbour_difference_max=float(nb.max()))
+    if not out["continued"]:  # step 3 skipped (friction)
+        return out
     other = [c for c in checks if c.other_equilibria]
     dist = [max(d for d, ok in zip(c.continued_distance, c.continued_converged) if ok)
             for c in other]
-    if not any(c.continued_distance for c in checks):  # step 3 skipped (friction)
-        return dict(samples=len(checks), rho=checks[0].rho, continued=False,
-                    neighbour_difference_median=float(np.median(nb)),
-                    neighbour_difference_max=float(nb.max()))
-    return dict(samples=len(checks), rho=checks[0].rho, continued=True,
-                neighbour_difference_median=float(np.median(nb)),
-                neighbour_difference_max=float(nb.max()),
-                samples_with_other_equilibria=len(other),
+    return dict(out, samples_with_other_equilibria=len(other),
                 samples_with_lower_energy_equilibria=sum(
                     1 for c in checks if c.lower_energy_equilibria),
                 other_equilibrium_distance_median=float(np.median(dist)) if dist else 0.0,
