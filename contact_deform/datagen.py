@@ -103,6 +103,10 @@ class GenerateSettings:
             # (fem/solver.py _solve_path), not of a depth reached in one step
             raise ConfigError("GenerateSettings: solver.friction > 0 needs press_step (each "
                               "depth reached by a press in load steps)")
+        lag_keys = sorted({"friction_lags", "friction_lag_slip"} & set(self.solver or {}))
+        if friction == 0 and lag_keys:
+            raise ConfigError(f"GenerateSettings.solver: {', '.join(lag_keys)} set without "
+                              "friction (expected solver.friction > 0 with them)")
 
 
 def _merge(base: dict, over: dict) -> dict:

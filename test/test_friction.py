@@ -53,7 +53,8 @@ def test_friction_profile_is_c1_and_matches_abs_beyond_eps():
 
 @pytest.mark.parametrize("scale", [0.3 * EPS, 5 * EPS])
 def test_friction_gradient_and_hessian_match_finite_differences(scale):
-    """Slips below eps (the smoothed, spring-like part) and above it (|s|)."""
+    """Slips below eps (the smoothed, spring-like part) and above it (|s|): the gradient and
+    the Hessian against central differences, the Hessian PSD."""
     fc, y, rng = _case()
     x = y + rng.normal(size=y.shape) * scale
     D, g, H = fc.friction_terms(x)
@@ -71,14 +72,13 @@ def test_friction_gradient_and_hessian_match_finite_differences(scale):
     assert np.all(g[0] == 0) and np.all(H[0] == 0)  # lam = 0
     for i in range(len(x)):
         assert np.linalg.eigvalsh(H[i]).min() >= -1e-9 * max(1.0, np.abs(H[i]).max())
-    if scale > EPS:  # |s| regime: the Hessian is exact
-        for i in range(1, len(x)):
-            Hfd = np.zeros((3, 3))
-            for c in range(3):
-                e = np.zeros_like(x)
-                e[i, c] = h
-                Hfd[:, c] = (fc.friction_terms(x + e)[1][i] - fc.friction_terms(x - e)[1][i]) / (2 * h)
-            np.testing.assert_allclose(H[i], Hfd, rtol=1e-4, atol=1e-6 * np.abs(H[i]).max())
+    for i in range(1, len(x)):  # exact in both regimes (the lagged potential's Hessian)
+        Hfd = np.zeros((3, 3))
+        for c in range(3):
+            e = np.zeros_like(x)
+            e[i, c] = h
+            Hfd[:, c] = (fc.friction_terms(x + e)[1][i] - fc.friction_terms(x - e)[1][i]) / (2 * h)
+        np.testing.assert_allclose(H[i], Hfd, rtol=1e-4, atol=1e-6 * np.abs(H[i]).max())
 
 
 def test_friction_force_obeys_coulomb_and_vanishes_at_stick():
@@ -118,7 +118,8 @@ def test_lagged_friction_carries_stick_points_with_the_collider():
 
 
 def test_settings_refuse_bad_friction():
-    for bad in (dict(friction=-0.1), dict(friction_slip=0.0), dict(friction_lags=0)):
+    for bad in (dict(friction=-0.1), dict(friction_slip=0.0), dict(friction_lags=0),
+                dict(friction_lag_slip=0.5)):
         with pytest.raises(SolverError, match="friction"):
             SolverSettings(**bad)
 
@@ -148,3 +149,26 @@ def test_sphere_sliding_on_a_block_sticks_with_friction_and_slips_without():
     assert all(r.converged for r in one.values())
     np.testing.assert_allclose(one[1e-12].d, one[0.0].d, atol=1e-9)
     assert np.linalg.norm(one[5.0].d - one[0.0].d) > 0.01 * np.linalg.norm(one[0.0].d)
+
+
+def test_a_wider_first_lag_lands_on_the_same_solution():
+    """friction_lag_slip: the first of two lags solved with a 10x wider smoothing slip only
+    sets the second's normal forces, so the press and slide of the block end where the plain
+    two lags do (within 1e-3 of the displacement); with one lag it is not used at all."""
+    mesh = box_tet_mesh([0, 0, 0], [1.0, 1.0, 0.5], (6, 6, 3))
+    fixed = np.flatnonzero(mesh.nodes[:, 2] < 1e-9)
+    path = ([Pose(np.eye(3), [0.5, 0.5, 0.8 - dd]) for dd in (0.02, 0.04, 0.06)]
+            + [Pose(np.eye(3), [0.5 + s, 0.5, 0.74]) for s in (0.025, 0.05, 0.075, 0.1)])
+
+    def run(lags, factor):
+        return solve_full(mesh, MAT, Sphere(0.3), path, fixed,
+                          SolverSettings(newton_rtol=1e-9, friction=5.0, friction_slip=1e-4,
+                                         friction_lags=lags, friction_lag_slip=factor))
+    plain, wide = run(2, 1.0), run(2, 10.0)
+    assert plain.converged and wide.converged
+    rel = np.linalg.norm(wide.d - plain.d) / np.linalg.norm(plain.d)
+    assert 0 < rel < 1e-3
+    one, one_wide = run(1, 1.0), run(1, 10.0)
+    np.testing.assert_array_equal(one.d, one_wide.d)
+    # and the wide first lag did act: the one-lag answer is further away than that
+    assert np.linalg.norm(one.d - plain.d) / np.linalg.norm(plain.d) > 10 * rel

@@ -165,7 +165,19 @@ def test_frictional_set_generates_resolves_and_is_checked_without_continuation(t
     assert gen_main(args[:-3] + ["--no-progress", "--friction", "0.5",
                                  "--out", str(tmp_path / "x")]) == 2
     assert gen_main(args + ["--friction", "-1", "--out", str(tmp_path / "y")]) == 2
-    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+    # the lag settings: recorded, and refused without friction or out of range
+    assert gen_main(args + ["--friction", "1.0", "--friction-lags", "3", "--friction-lag-slip",
+                            "10", "--out", str(tmp_path / "f3")]) == 0
+    got = SampleSet(tmp_path / "f3").meta["solver"]
+    assert (got["friction"], got["friction_lags"], got["friction_lag_slip"]) == (1.0, 3, 10.0)
+    assert gen_main(args + ["--friction-lags", "3", "--out", str(tmp_path / "z")]) == 2
+    assert gen_main(args + ["--friction", "1.0", "--friction-lag-slip", "0.5",
+                            "--out", str(tmp_path / "w")]) == 2
+    # another lag setting is another request: the set made with the defaults refuses it
+    assert gen_main(args + ["--friction", "1.0", "--friction-lags", "1",
+                            "--out", str(tmp_path / "f1")]) == 2
+    for d in "xyzw":
+        assert not (tmp_path / d).exists()
 
 
 def test_refined_frictional_set_of_a_deformed_configuration_solves_again_onto_its_targets(tmp_path):

@@ -43,6 +43,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--friction", type=float, metavar="MU",
                    help="Coulomb friction of the contact (the solver's friction; lagged as in "
                         "IPC, fem/contact.py; needs --press-step; default: frictionless)")
+    p.add_argument("--friction-lags", type=int, metavar="K",
+                   help="with --friction: solves per load step, the normal forces re-lagged "
+                        "between them (SolverSettings.friction_lags; default: config, 2)")
+    p.add_argument("--friction-lag-slip", type=float, metavar="F",
+                   help="with --friction: a step's first lag (of two or more) solved with the "
+                        "smoothing slip times F >= 1 (SolverSettings.friction_lag_slip; 10 halves "
+                        "the Newton iterations of a fingertip press; default: config, 1)")
     p.add_argument("--jobs", type=int, help="worker processes")
     p.add_argument("--seed", type=int, help="seed of the plan")
     p.add_argument("--skip-configurations", type=int,
@@ -58,6 +65,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def _solver_overrides(a) -> dict | None:
+    """The solver settings named on the command line (None: the config's)."""
+    over = {k: v for k, v in (("friction", a.friction), ("friction_lags", a.friction_lags),
+                              ("friction_lag_slip", a.friction_lag_slip)) if v is not None}
+    return over or None
+
+
 def main(argv=None) -> int:
     a = parse_args(argv)
     try:
@@ -67,7 +81,7 @@ def main(argv=None) -> int:
             "press_step": a.press_step, "refine_radius": a.refine_radius,
             "jobs": a.jobs, "seed": a.seed, "skip_configurations": a.skip_configurations,
             "skip_locations": a.skip_locations, "skip_rotations": a.skip_rotations,
-            "solver": None if a.friction is None else {"friction": a.friction}},
+            "solver": _solver_overrides(a)},
             config=a.config)
         summary = generate(a.scene, a.collider, a.out, a.variant, settings, limit=a.limit,
                            retry_failed=a.retry_failed, progress=not a.no_progress)

@@ -205,8 +205,10 @@ class FrictionalContact:
     y (k, 3) the points' stick positions [m], lam (k,) their lagged normal forces [N], T
     (k, 3, 2) their lagged tangent bases, mu the Coulomb coefficient, eps the smoothing slip
     [m]. Same interface as PenaltyContact (energy, gradient, forces, all_terms): the
-    friction's Hessian blocks (3x3 per point) are PSD (the slip-direction term of |s| kept,
-    the negative one of f0 below eps dropped), in both the Gauss-Newton and the full blocks."""
+    friction's Hessian blocks (3x3 per point) are exact and PSD (the lagged potential's
+    Hessian: below eps its slip-direction curvature is w (2/eps - 2 s/eps^2) >= 0, above
+    w/s across the slip direction and 0 along it), in both the Gauss-Newton and the full
+    blocks."""
 
     def __init__(self, penalty: PenaltyContact, y, lam, T, mu: float, eps: float):
         self.penalty = penalty
@@ -238,6 +240,11 @@ class FrictionalContact:
         if np.any(big):
             uh = u[big] / s[big, None]
             H2[big] -= (w * f1_s)[big, None, None] * uh[:, :, None] * uh[:, None, :]
+        lo = ~big  # below eps: d(f1/s)/ds = -1/eps^2 adds -(w s / eps^2) uh uh^T; along uh
+        if np.any(lo):  # the block is then w (2/eps - 2 s/eps^2) >= 0: exact and still PSD
+            uh = u[lo] / np.maximum(s[lo], 1e-300)[:, None]  # 0 at s = 0 (stuck exactly)
+            H2[lo] -= (w[lo] * s[lo] / self.eps ** 2)[:, None, None] \
+                * uh[:, :, None] * uh[:, None, :]
         H[i] = np.einsum("kia,kab,kjb->kij", Ti, H2, Ti)
         return float(w @ f0), g, H
 

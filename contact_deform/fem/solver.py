@@ -93,13 +93,18 @@ class SolverSettings:
     friction: float = 0.0  # mu
     friction_slip: float = 5e-5  # [m] slip below which friction acts as a spring (IPC eps_v h)
     friction_lags: int = 2  # solves per load step, the normal forces re-lagged between them
+    friction_lag_slip: float = 1.0  # the smoothing slip of a step's first lag (of two or
+    #                                 more) as a multiple of friction_slip: that lag only sets
+    #                                 the next one's normal forces (10: a fingertip press in
+    #                                 about half the Newton iterations, docs/STATUS.md s. 25)
 
     def __post_init__(self) -> None:
         if not (float(self.friction) >= 0 and float(self.friction_slip) > 0
-                and int(self.friction_lags) >= 1):
-            raise SolverError(f"SolverSettings: friction must be >= 0, friction_slip > 0 [m] "
-                              f"and friction_lags >= 1, found {self.friction!r}, "
-                              f"{self.friction_slip!r}, {self.friction_lags!r}")
+                and int(self.friction_lags) >= 1 and float(self.friction_lag_slip) >= 1):
+            raise SolverError(f"SolverSettings: friction must be >= 0, friction_slip > 0 [m], "
+                              f"friction_lags >= 1 and friction_lag_slip >= 1, found "
+                              f"{self.friction!r}, {self.friction_slip!r}, "
+                              f"{self.friction_lags!r}, {self.friction_lag_slip!r}")
 
 
 @dataclass
@@ -397,7 +402,8 @@ def _solve_path(prob: ContactProblem, d: np.ndarray, path: list, collider, x_bas
     previous step's end carried with the collider (for the first step: the start d's
     positions, carried from ``start_pose``, the collider pose at which d is an equilibrium,
     or held where they are when it is None: a press from first touch), normal forces from
-    the step's start, then re-lagged from its solution (``friction_lags`` solves in all).
+    the step's start, then re-lagged from its solution (``friction_lags`` solves in all; of
+    two or more, the first with the smoothing slip times ``friction_lag_slip``).
     Returns (d, stats of the last solve with iterations and CG summed)."""
     total_it = total_cg = 0
     prob.x_base = np.asarray(x_base, dtype=np.float64).reshape(prob.n, 3)
@@ -409,11 +415,15 @@ def _solve_path(prob: ContactProblem, d: np.ndarray, path: list, collider, x_bas
         prob.set_contact(x_base, collider, p)
         penalty = prob.contact
         frictional = s.friction > 0 and end is not None
-        for _ in range(int(s.friction_lags) if frictional else 1):
-            if frictional:
+        lags = int(s.friction_lags) if frictional else 1
+        for j in range(lags):
+            if frictional:  # a first lag of several only sets the next one's normal
+                #             forces: solved with a wider smoothing slip (fewer cut steps)
+                eps = s.friction_slip * (float(s.friction_lag_slip) if j == 0 < lags - 1
+                                         else 1.0)
                 prob.contact = lagged_friction(penalty, end[0], end[1],
                                                prob.positions(d)[prob.contact_nodes],
-                                               s.friction, s.friction_slip)
+                                               s.friction, eps)
             d, st = _newton(prob, d, linear, project, s)
             total_it += st["iterations"]
             total_cg += st["cg"]
