@@ -48,8 +48,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "between them (SolverSettings.friction_lags; default: config, 2)")
     p.add_argument("--friction-lag-slip", type=float, metavar="F",
                    help="with --friction: a step's first lag (of two or more) solved with the "
-                        "smoothing slip times F >= 1 (SolverSettings.friction_lag_slip; 10 halves "
-                        "the Newton iterations of a fingertip press; default: config, 1)")
+                        "smoothing slip times F >= 1 (SolverSettings.friction_lag_slip; 10: 26 to "
+                        "46%% fewer Newton iterations on fingertip presses; default: config, "
+                        "1)")
     p.add_argument("--jobs", type=int, help="worker processes")
     p.add_argument("--seed", type=int, help="seed of the plan")
     p.add_argument("--skip-configurations", type=int,

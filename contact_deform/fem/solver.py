@@ -95,8 +95,8 @@ class SolverSettings:
     friction_lags: int = 2  # solves per load step, the normal forces re-lagged between them
     friction_lag_slip: float = 1.0  # the smoothing slip of a step's first lag (of two or
     #                                 more) as a multiple of friction_slip: that lag only sets
-    #                                 the next one's normal forces (10: a fingertip press in
-    #                                 about half the Newton iterations, docs/STATUS.md s. 25)
+    #                                 the next one's normal forces (10: 26 to 46% fewer
+    #                                 Newton iterations on fingertip presses, STATUS s. 25)
 
     def __post_init__(self) -> None:
         if not (float(self.friction) >= 0 and float(self.friction_slip) > 0
