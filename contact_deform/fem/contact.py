@@ -235,16 +235,13 @@ class FrictionalContact:
         f0, _, f1_s = friction_profile(s, self.eps)
         w = self.mu * self.lam[i]
         g[i] = np.einsum("kia,ka->ki", Ti, (w * f1_s)[:, None] * u)
-        H2 = (w * f1_s)[:, None, None] * np.eye(2)[None]
-        big = s >= self.eps  # |s| itself: curvature only across the slip direction
-        if np.any(big):
-            uh = u[big] / s[big, None]
-            H2[big] -= (w * f1_s)[big, None, None] * uh[:, :, None] * uh[:, None, :]
-        lo = ~big  # below eps: d(f1/s)/ds = -1/eps^2 adds -(w s / eps^2) uh uh^T; along uh
-        if np.any(lo):  # the block is then w (2/eps - 2 s/eps^2) >= 0: exact and still PSD
-            uh = u[lo] / np.maximum(s[lo], 1e-300)[:, None]  # 0 at s = 0 (stuck exactly)
-            H2[lo] -= (w[lo] * s[lo] / self.eps ** 2)[:, None, None] \
-                * uh[:, :, None] * uh[:, None, :]
+        # d/du (f1_s u) = f1_s I + s (f1_s)' uh uh^T, (f1_s)' = -1/s^2 above eps (|s|: no
+        # curvature along the slip) and -1/eps^2 below (along the slip w (2/eps - 2 s/eps^2)
+        # >= 0): exact and PSD in both regimes; uh = 0 where the point is stuck exactly
+        uh = u / np.maximum(s, 1e-300)[:, None]
+        along = w * np.where(s >= self.eps, f1_s, s / self.eps ** 2)  # -w s (f1_s)'
+        H2 = (w * f1_s)[:, None, None] * np.eye(2)[None] \
+            - along[:, None, None] * uh[:, :, None] * uh[:, None, :]
         H[i] = np.einsum("kia,kab,kjb->kij", Ti, H2, Ti)
         return float(w @ f0), g, H
 

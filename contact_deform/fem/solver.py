@@ -419,8 +419,8 @@ def _solve_path(prob: ContactProblem, d: np.ndarray, path: list, collider, x_bas
         for j in range(lags):
             if frictional:  # a first lag of several only sets the next one's normal
                 #             forces: solved with a wider smoothing slip (fewer cut steps)
-                eps = s.friction_slip * (float(s.friction_lag_slip) if j == 0 < lags - 1
-                                         else 1.0)
+                wide = j == 0 and lags > 1
+                eps = s.friction_slip * (float(s.friction_lag_slip) if wide else 1.0)
                 prob.contact = lagged_friction(penalty, end[0], end[1],
                                                prob.positions(d)[prob.contact_nodes],
                                                s.friction, eps)
