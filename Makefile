@@ -65,8 +65,11 @@ GEN_duck_sphere := --scene duck --collider sphere --configurations 4 --locations
 # held out 0.742 against refined targets, where 1,907 coarse samples scored 0.815 against coarse
 # ones (the same held-out states; docs/STATUS.md, sessions 21 and 22). Three times the data did
 # not help: the first 180 locations (--limit 1440 from empty, 1,371 converged) gave 0.755 / 0.787
-# (seeds 2 / 0), and twice the steps per epoch 0.775 (docs/STATUS.md, session 23)
-TRAIN_duck_fingertip := --shared-handles --val-by location --loss projected --projection nullspace_stiffness --depth-input --direction-input --geometry-input --lr 0.003 --epochs 200 --width 192 --layers 3 --seed 2 --reach-max 0.06
+# (seeds 2 / 0), and twice the steps per epoch 0.775 (docs/STATUS.md, session 23). The field's
+# frame is --frame auto's "axis" for a capsule (features.axis_frame; session 26): on these 480
+# samples 0.723 / 0.684 held out (seeds 2 / 0; in the collider frame 0.742 / 0.775); seed 0 has
+# the better validation error (0.698 against 0.715)
+TRAIN_duck_fingertip := --shared-handles --val-by location --loss projected --projection nullspace_stiffness --depth-input --direction-input --geometry-input --lr 0.003 --epochs 200 --width 192 --layers 3 --seed 0 --reach-max 0.06
 GEN_duck_fingertip := --scene duck --collider fingertip --configurations 1 --locations 240 --rotations 4 --depths 2 --refine-radius 0.03 --limit 480 --jobs 2
 TRAIN_hand_cube := --outlier-ratio 3
 GEN_hand_cube := --scene hand --collider cube --configurations 1 --locations 40 --rotations 2 --depths 3

@@ -416,6 +416,121 @@ def test_contact_frame_field_runtime_checks_its_meta_and_builds_the_frame(tmp_pa
     np.testing.assert_allclose(u1, rt.evaluate((xs - t) @ Rf, W)[0] @ Rf.T, atol=1e-15)
 
 
+def _turn_z(b):
+    return np.array([[np.cos(b), -np.sin(b), 0.0], [np.sin(b), np.cos(b), 0.0], [0.0, 0.0, 1.0]])
+
+
+def test_axis_frame_is_a_symmetry_of_the_capsule_that_brings_the_contact_into_the_xz_half_plane():
+    from contact_deform.colliders import Box, Capsule
+    from contact_deform.field.features import axis_frame, field_frame
+    from contact_deform.geometry import Pose
+
+    assert field_frame(Capsule(0.008, 0.02)) == "axis"
+    assert field_frame({"shape": "capsule", "radius": 0.008, "half_length": 0.02}) == "axis"
+    assert field_frame(Box(np.full(3, 0.02))) == "collider"
+    col = Capsule(0.008, 0.02)
+    rng = np.random.default_rng(11)
+    flip = np.diag([1.0, -1.0, -1.0])  # the half turn about local x
+    for k in range(20):
+        R, t = pose(100 + k)
+        e = rng.normal(size=3)
+        e /= np.linalg.norm(e)
+        Rf = axis_frame(R, e)
+        np.testing.assert_allclose(Rf.T @ Rf, np.eye(3), atol=1e-12)
+        assert abs(np.linalg.det(Rf) - 1.0) < 1e-12
+        p = t + rng.normal(size=(50, 3)) * 0.03  # the same collider: the same SDF everywhere
+        np.testing.assert_allclose(col.sdf_world(Pose(Rf, t), p)[0], col.sdf_world(Pose(R, t), p)[0],
+                                   atol=1e-12)
+        el = Rf.T @ e  # (sin b, 0, cos b), b in [0, pi/2]
+        assert abs(el[1]) < 1e-12 and el[0] >= 0.0 and el[2] >= 0.0
+        # every pose of the same collider (turned about its axis, or half turned) has one frame
+        for G in (_turn_z(rng.uniform(0, 2 * np.pi)), flip @ _turn_z(rng.uniform(0, 2 * np.pi))):
+            np.testing.assert_allclose(axis_frame(R @ G, e), Rf, atol=1e-10)
+    R = pose(3)[0]
+    np.testing.assert_allclose(axis_frame(R, R[:, 2]), R, atol=1e-12)  # along the axis: R
+    np.testing.assert_allclose(axis_frame(R, -R[:, 2]), R @ flip, atol=1e-12)
+    np.testing.assert_allclose(axis_frame(R, np.zeros(3)), R, atol=0)  # nothing in reach
+
+
+def test_axis_frame_field_is_one_field_for_every_pose_of_the_same_capsule():
+    from contact_deform.colliders import Capsule
+    from contact_deform.field.features import axis_frame, field_direction
+
+    mesh, sub = toy_subspace()
+    H = sub.n_handles
+    rng = np.random.default_rng(12)
+    torch.manual_seed(12)
+    nrm = Normalisation(np.r_[rng.normal(size=3) * 0.1, 0.005, np.zeros(3)],
+                        np.r_[rng.uniform(0.05, 0.2, 3), 0.003, np.ones(3)],
+                        rng.normal(size=(H, 12)), rng.uniform(0.5, 2, (H, 12)),
+                        np.array([0.01, 0.02, 0.03]))
+    m = ContactField(FieldConfig(H, (16, 12), depth_input=True, direction_input=True), nrm)
+    with torch.no_grad():
+        for p in m.parameters():
+            p.mul_(3.0)
+    col = Capsule(0.008, 0.02)
+    q = sub.rest_state()
+    xs = sub.deform(q)
+    surf = xs[mesh.surface_nodes]
+    F, W = sub.frames(q), sub.weights
+    tilt = axis_angle_to_matrix(np.array([0.6, 0.3, 0.0]))  # the axis 40 degrees off the normal
+    R = tilt @ np.diag([1.0, -1.0, -1.0])  # its lower end presses the top face (z = 0.1)
+    t = np.array([0.1, 0.05, 0.1 + 0.008 - 0.004]) - R @ np.array([0.0, 0.0, 0.02])  # 4 mm
+    ax = FieldRuntime(m, dtype=np.float64, meta={"frame": "axis"})
+    co = FieldRuntime(m, dtype=np.float64, meta={"frame": "collider"})
+    assert ax.frame_from_surface and ax.needs_surface
+    depth, e = field_direction(col, R, t, surf)
+    assert depth > 0.003
+    Rf, d, direction = ax.surface_inputs(R, t, surf, col)
+    np.testing.assert_allclose(Rf, axis_frame(R, e), atol=0)
+    np.testing.assert_allclose(ax.field_rotation(R, t, surf, col), Rf, atol=0)
+    np.testing.assert_allclose(direction, e @ Rf, atol=0)
+    u = ax.displacement(xs, W, F, R, t, surf, col)
+    assert np.abs(u).max() > 1e-4
+    for G in (_turn_z(1.1), np.diag([1.0, -1.0, -1.0]) @ _turn_z(-2.3)):
+        np.testing.assert_allclose(ax.displacement(xs, W, F, R @ G, t, surf, col), u, atol=1e-12)
+        assert np.abs(co.displacement(xs, W, F, R @ G, t, surf, col)
+                      - co.displacement(xs, W, F, R, t, surf, col)).max() > 1e-5
+    # and u = R_f r((x - t) R_f) with the frame's direction: the collider-frame field at R_f
+    np.testing.assert_allclose(u, co.displacement(xs, W, F, Rf, t, surf, col), atol=1e-12)
+
+
+def test_axis_frame_training_targets_are_turned_into_each_samples_frame():
+    from contact_deform.colliders import Capsule, Sphere
+    from contact_deform.field.features import axis_frame, contact_direction_or_nearest
+    from contact_deform.field.train import TrainConfig, build_data
+    from contact_deform.geometry import Pose
+
+    mesh, sub = toy_subspace()
+    col = Capsule(0.008, 0.02)
+    q = sub.rest_state()
+    xs = sub.deform(q)
+    surf = xs[mesh.surface_nodes]
+    rng = np.random.default_rng(13)
+    smps = []
+    for i, t in enumerate([np.array([0.1, 0.05, 0.125]), np.array([0.225, 0.05, 0.05])]):
+        R = pose(i + 1)[0]
+        d = rng.normal(size=(mesh.n_nodes, 3)) * 1e-3  # a world displacement
+        smps.append({"r": d @ R, "d": d, "q": q, "R": R, "t": t, "config_index": 0,
+                     "contact_node": i})
+    data = build_data(smps, mesh, sub, TrainConfig(far_fraction=1.0), frame="axis", collider=col)
+    assert data.frame_meta == {"frame": "axis"}
+    for s, smp in enumerate(smps):
+        phi = col.sdf_world(Pose(smp["R"], smp["t"]), surf)[0]
+        e = contact_direction_or_nearest(surf, phi, smp["t"])
+        Rf = axis_frame(smp["R"], e)
+        np.testing.assert_allclose(data.frames[s], Rf, atol=1e-12)
+        np.testing.assert_allclose(data.direction[s], e @ Rf, atol=1e-12)
+        sel = data.nodes.sid == s
+        np.testing.assert_allclose(data.nodes.r[sel], smp["d"][data.nodes.node[sel]] @ Rf, atol=1e-15)
+        np.testing.assert_allclose(data.nodes.z[sel], (xs[data.nodes.node[sel]] - smp["t"]) @ Rf,
+                                   atol=1e-15)
+    with pytest.raises(DataError, match="symmetric about its axis"):
+        build_data(smps, mesh, sub, TrainConfig(), frame="axis", collider=Sphere(0.02))
+    with pytest.raises(DataError, match="needs the collider"):
+        build_data(smps, mesh, sub, TrainConfig(), frame="axis")
+
+
 def test_contact_frame_training_targets_are_turned_into_each_samples_frame():
     from contact_deform.colliders import Sphere
     from contact_deform.field.features import CONTACT_MARGIN, UP, surface_contact_frame

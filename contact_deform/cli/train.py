@@ -3,7 +3,7 @@
     contact-deform-train --data DIR --out MODEL.pt [--config config/train.yaml]
         [--method contact_centric|dense|object_space] [--epochs N] [--width W] [--layers L]
         [--configurations N] [--device cpu|cuda|auto] [--seed S]
-        [--frame auto|collider|translation|contact] [--loss points|projected]
+        [--frame auto|collider|translation|contact|axis] [--loss points|projected]
         [--projection nullspace|nullspace_stiffness] [--depth-input] [--lr LR]
         [--reach-max M] [--shared-handles] [--val-by auto|configuration|location]
 
@@ -84,8 +84,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--lr", type=float, help="peak learning rate (TrainConfig.lr; default: config)")
     p.add_argument("--frame", choices=("auto",) + FRAMES, default="auto",
                    help="the field's frame (auto: the config's frames entry for the scene/"
-                        "collider, else 'contact' for a sphere and 'collider' otherwise; "
-                        "features.field_frame)")
+                        "collider, else 'contact' for a sphere, 'axis' for a capsule and "
+                        "'collider' otherwise; features.field_frame)")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
 

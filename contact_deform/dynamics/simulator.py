@@ -500,7 +500,8 @@ class Simulator:
             st.nullspace = self._projector(fld)
             # the field's frame: the collider's (Eq. 2), the world axes ("translation"), or
             # the "contact" frame from x_s's surface nodes near the collider at the predicted
-            # state, held for the substep (features.contact_frame)
+            # state, held for the substep (features.contact_frame), or the "axis" frame from
+            # the contact direction there (features.axis_frame)
             depth = direction = None
             if getattr(fld, "needs_surface", False):
                 # only surface nodes within radius + the weights' cutoff carry weight

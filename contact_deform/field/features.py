@@ -18,7 +18,10 @@ import numpy as np
 from ..geometry import Pose
 
 
-FRAMES = ("collider", "translation", "contact")
+FRAMES = ("collider", "translation", "contact", "axis")
+# collider shapes the "axis" frame applies to: symmetric under every turn about their local z
+# axis and under a half turn about any axis normal to it through their origin
+AXIS_SHAPES = ("capsule",)
 UP = (0.0, 0.0, 1.0)  # the scenes' up axis (world z): the "contact" frame's e1 reference
 CONTACT_MARGIN = 1e-3  # [m] default softness of the "contact" frame's weights
 CONTACT_CUTOFF = 8.0  # the weights reach zero at phi = CONTACT_CUTOFF x margin
@@ -31,14 +34,18 @@ def field_frame(collider) -> str:
     orientation: training needs one rotation and no run-time orientation is unseen (our
     choice: model only what the scene needs). The "contact" frame (``contact_frame``) turns
     with the contact instead, so that a dent on any face of the object is one pattern in
-    the field's frame. "translation" (the collider's origin with the world axes) is the
+    the field's frame. For a collider symmetric about an axis (a capsule: ``AXIS_SHAPES``)
+    the "axis" frame (``axis_frame``) is T_c turned about that axis to the contact: the
+    presses that differ by a turn about the axis are one pattern in it. "translation" (the collider's origin with the world axes) is the
     frame of fields trained before "contact" existed. collider: a Collider, its
     ``params()`` (a sample set's meta "collider_params"), or None ("collider")."""
     if collider is None:
         return "collider"
     shape = collider.get("shape") if isinstance(collider, dict) else \
         collider.params().get("shape")
-    return "contact" if shape == "sphere" else "collider"
+    if shape == "sphere":
+        return "contact"
+    return "axis" if shape in AXIS_SHAPES else "collider"
 
 
 def frame_rotation(R: np.ndarray, frame: str) -> np.ndarray:
@@ -50,6 +57,8 @@ def frame_rotation(R: np.ndarray, frame: str) -> np.ndarray:
         return np.eye(3)
     if frame == "contact":
         raise ValueError("the 'contact' frame depends on the surface: use contact_frame")
+    if frame == "axis":
+        raise ValueError("the 'axis' frame depends on the contact: use axis_frame")
     raise ValueError(f"field frame must be one of {FRAMES}, found {frame!r}")
 
 
@@ -129,6 +138,35 @@ def contact_frame(e3: np.ndarray | None, up=UP) -> np.ndarray:
     # e2 = e3 x e1
     fx, fy, fz = cy * ez - cz * ey, cz * ex - cx * ez, cx * ey - cy * ex
     return np.array([[ex, fx, cx], [ey, fy, cy], [ez, fz, cz]])
+
+
+def axis_frame(R: np.ndarray, e) -> np.ndarray:
+    """(3,3) the "axis" frame's rotation R_f = R G of a collider at rotation R that is
+    symmetric about its local z axis (``AXIS_SHAPES``), for the contact direction e (3,)
+    world (``contact_direction_or_nearest``; zeros: none). G = F Rz(alpha) is a symmetry of
+    the collider, so (R_f, t) is the same collider as (R, t): F the half turn about local x
+    where e's axial component R^T e . z is negative, Rz(alpha) the turn about z that brings
+    e's part normal to the axis onto +x. In the frame, e = (sin b, 0, cos b) with b in
+    [0, pi/2]: b is the angle between the axis and the contact direction, and the turn of
+    the contact about the axis (which the collider cannot tell) is gone from the field's
+    inputs and targets. Where e lies along the axis (its normal part below 1e-9) alpha is 0;
+    alpha turns fast near there, and F flips where the contact crosses the collider's
+    equator (a side press): the frame is piecewise smooth, like ``contact_frame``.
+
+    Not in the paper, which parameterises the field in T_c (Eq. 2); ours. Measured on the
+    duck + fingertip (docs/STATUS.md, session 26), the same samples and recipe: held-out
+    error 0.742 / 0.775 in T_c, 0.723 / 0.684 in this frame (seeds 2 / 0)."""
+    R = np.asarray(R, np.float64)
+    dx, dy, dz = (float(v) for v in (R.T @ np.asarray(e, np.float64).reshape(3)))
+    flip = dz < 0.0
+    if flip:  # F = diag(1, -1, -1): the half turn about local x
+        dy, dz = -dy, -dz
+    h = math.hypot(dx, dy)
+    c, s = (dx / h, dy / h) if h > 1e-9 else (1.0, 0.0)
+    G = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    if flip:
+        G[1:] *= -1.0  # F Rz: rows y and z negated
+    return R @ G
 
 
 def surface_contact_direction(collider, R: np.ndarray, t: np.ndarray, points: np.ndarray,

@@ -25,9 +25,9 @@ import torch
 from torch import nn
 
 from ..errors import ConfigError
-from .features import (CONTACT_MARGIN, FRAMES, UP, Normalisation, contact_frame, field_direction,
-                       frame_rotation, press_depth, relative_frames, relative_frames_grad,
-                       surface_contact_frame, surface_inputs)
+from .features import (CONTACT_MARGIN, FRAMES, UP, Normalisation, axis_frame, contact_frame,
+                       field_direction, frame_rotation, press_depth, relative_frames,
+                       relative_frames_grad, surface_contact_frame, surface_inputs)
 from .geometry import GEOMETRY_INPUTS
 from .nullspace import PROJECTIONS
 
@@ -308,8 +308,9 @@ class FieldRuntime:
 
     @property
     def frame_from_surface(self) -> bool:
-        """Whether ``field_rotation`` needs the object's surface (the "contact" frame)."""
-        return self.frame == "contact"
+        """Whether ``field_rotation`` needs the object's surface (the "contact" and "axis"
+        frames)."""
+        return self.frame in ("contact", "axis")
 
     @property
     def depth_input(self) -> bool:
@@ -366,7 +367,12 @@ class FieldRuntime:
         (k, 3) world surface nodes of x_s near it (none: the frame of a press from above). Callers
         build z and u with it (z = (x - t) R_f, u = r R_f^T) and hold it for the substep:
         the field's derivatives (drdz, grad_q, vjp) take R_f as given (a lagged frame, like
-        a lagged contact normal)."""
+        a lagged contact normal). "axis": ``features.axis_frame`` of R and the contact
+        direction of ``collider`` against ``surface`` (features.field_direction; none: R)."""
+        if self.frame == "axis":
+            if surface is None or collider is None or t is None:
+                return np.asarray(R, np.float64)
+            return axis_frame(R, field_direction(collider, R, t, surface)[1])
         if self.frame != "contact":
             return frame_rotation(R, self.frame)
         if surface is None or collider is None or t is None:
@@ -383,7 +389,8 @@ class FieldRuntime:
             if collider is None:
                 raise ValueError("a field with the direction input needs its collider")
             depth, e = field_direction(collider, R, t, surface)
-            Rf = self.field_rotation(R, t, surface, collider)
+            Rf = axis_frame(R, e) if self.frame == "axis" else \
+                self.field_rotation(R, t, surface, collider)
             return Rf, depth, e @ np.asarray(Rf, np.float64)
         if (self.frame == "contact" and self.depth_input and surface is not None
                 and collider is not None):

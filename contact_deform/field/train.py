@@ -21,8 +21,8 @@ from ..errors import DataError
 from .data import NO_CONTACT
 from ..geometry import Pose
 from .features import (CONTACT_CUTOFF, CONTACT_MARGIN, FRAMES, UP, Normalisation,
-                       contact_direction, contact_direction_or_nearest, contact_frame,
-                       frame_rotation, relative_frames)
+                       AXIS_SHAPES, axis_frame, contact_direction, contact_direction_or_nearest,
+                       contact_frame, frame_rotation, relative_frames)
 from .geometry import GEOMETRY_INPUTS, node_geometry
 from .model import ContactField, FieldConfig
 from .nullspace import PROJECTED
@@ -228,13 +228,17 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
     so the field learns zero there). frame: features.field_frame of the collider (other than
     "collider", the stored collider-frame targets r = R^T d are turned into the field's frame,
     r_f = R_f^T d: "translation" R_f = I; "contact" R_f from x_s's surface nodes and the
-    collider, ``collider`` required: ``features.contact_frame``)."""
+    collider, ``collider`` required: ``features.contact_frame``; "axis" likewise:
+    ``features.axis_frame``)."""
     if cfg.val_by not in VAL_BY:  # before any work
         raise DataError(f"TrainConfig.val_by must be one of {VAL_BY}, found {cfg.val_by!r}")
     if frame not in FRAMES:
         raise DataError(f"field frame must be one of {FRAMES}, found {frame!r}")
-    if frame == "contact" and collider is None:
-        raise DataError("the 'contact' field frame needs the collider (build_data collider=)")
+    if frame in ("contact", "axis") and collider is None:
+        raise DataError(f"the '{frame}' field frame needs the collider (build_data collider=)")
+    if frame == "axis" and collider.params().get("shape") not in AXIS_SHAPES:
+        raise DataError(f"the 'axis' field frame needs a collider symmetric about its axis "
+                        f"({', '.join(AXIS_SHAPES)}), found {collider.params().get('shape')!r}")
     sn = mesh.surface_nodes
     rng = np.random.default_rng(cfg.seed)
     edges = surface_edges(mesh.faces)
@@ -260,6 +264,8 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
                                 f"{CONTACT_CUTOFF * CONTACT_MARGIN * 1e3:.0f} mm of the "
                                 "collider, no contact frame")
             Rf = contact_frame(e3, UP)
+        elif frame == "axis":  # the contact direction of x_s's surface, as the run time's
+            Rf = axis_frame(R, contact_direction_or_nearest(xs[sn], phi_s, t))
         else:
             Rf = frame_rotation(R, frame)
         # the direction input (features.field_direction), in the field's frame
