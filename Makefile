@@ -60,17 +60,22 @@ GEN_duck_sphere := --scene duck --collider sphere --configurations 4 --locations
 # (60 mm: 0.11); 3 hidden layers (the best validation error on the coarse targets: 0.824; 2
 # layers: 0.840). The targets are solved on the mesh refined once within 30 mm of the contact
 # (--refine-radius 0.03: an 8 mm capsule on 8.5 mm surface edges is one or two nodes of the
-# simulation mesh), 4 times the cost of a coarse solve, so only the first 60 of the plan's 240
-# locations (--limit 480, 55 min of FEM on two jobs; run again, it would solve the next 480):
-# held out 0.742 against refined targets, where 1,907 coarse samples scored 0.815 against coarse
+# simulation mesh), 4 times the cost of a coarse solve, so only a prefix of the plan (frictionless,
+# the first 60 of its 240 locations, --limit 480, 55 min of FEM on two jobs; run again, it would
+# solve the next 480): held out 0.742 against refined targets, where 1,907 coarse samples scored 0.815 against coarse
 # ones (the same held-out states; docs/STATUS.md, sessions 21 and 22). Three times the data did
 # not help: the first 180 locations (--limit 1440 from empty, 1,371 converged) gave 0.755 / 0.787
 # (seeds 2 / 0), and twice the steps per epoch 0.775 (docs/STATUS.md, session 23). The field's
 # frame is --frame auto's "axis" for a capsule (features.axis_frame; session 26): on these 480
-# samples 0.723 / 0.684 held out (seeds 2 / 0; in the collider frame 0.742 / 0.775); seed 0 has
-# the better validation error (0.698 against 0.715)
-TRAIN_duck_fingertip := --shared-handles --val-by location --loss projected --projection nullspace_stiffness --depth-input --direction-input --geometry-input --lr 0.003 --epochs 200 --width 192 --layers 3 --seed 0 --reach-max 0.06
-GEN_duck_fingertip := --scene duck --collider fingertip --configurations 1 --locations 240 --rotations 4 --depths 2 --refine-radius 0.03 --limit 480 --jobs 2
+# samples 0.723 / 0.684 held out (seeds 2 / 0; in the collider frame 0.742 / 0.775). Frictionless
+# targets are not a function of the pose (0.5 mm apart, presses differ by up to 1.1 of their
+# size: sessions 24, 25); with Coulomb friction mu = 0.5, pressed in 2 mm steps, they are
+# (0.02 to 0.14), and the field learns them better: the first 240 samples (30 locations) score
+# 0.642 / 0.647 held out (seeds 2 / 0) against frictional targets of the same held-out states,
+# where the 480 frictionless ones scored 0.723 / 0.684 against frictionless targets (session 26).
+# Seed 2: the better validation error (0.679 against 0.704)
+TRAIN_duck_fingertip := --shared-handles --val-by location --loss projected --projection nullspace_stiffness --depth-input --direction-input --geometry-input --lr 0.003 --epochs 200 --width 192 --layers 3 --seed 2 --reach-max 0.06
+GEN_duck_fingertip := --scene duck --collider fingertip --configurations 1 --locations 240 --rotations 4 --depths 2 --refine-radius 0.03 --press-step 0.002 --friction 0.5 --limit 240 --jobs 2
 TRAIN_hand_cube := --outlier-ratio 3
 GEN_hand_cube := --scene hand --collider cube --configurations 1 --locations 40 --rotations 2 --depths 3
 TRAIN_hand_sphere := --outlier-ratio 3 --reach-max 0.04
