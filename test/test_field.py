@@ -457,17 +457,7 @@ def test_axis_frame_field_is_one_field_for_every_pose_of_the_same_capsule():
     from contact_deform.field.features import axis_frame, field_direction
 
     mesh, sub = toy_subspace()
-    H = sub.n_handles
-    rng = np.random.default_rng(12)
-    torch.manual_seed(12)
-    nrm = Normalisation(np.r_[rng.normal(size=3) * 0.1, 0.005, np.zeros(3)],
-                        np.r_[rng.uniform(0.05, 0.2, 3), 0.003, np.ones(3)],
-                        rng.normal(size=(H, 12)), rng.uniform(0.5, 2, (H, 12)),
-                        np.array([0.01, 0.02, 0.03]))
-    m = ContactField(FieldConfig(H, (16, 12), depth_input=True, direction_input=True), nrm)
-    with torch.no_grad():
-        for p in m.parameters():
-            p.mul_(3.0)
+    m = _direction_field(sub.n_handles, seed=12)  # with the depth and direction inputs
     col = Capsule(0.008, 0.02)
     q = sub.rest_state()
     xs = sub.deform(q)
