@@ -36,9 +36,10 @@ def field_frame(collider) -> str:
     with the contact instead, so that a dent on any face of the object is one pattern in
     the field's frame. For a collider symmetric about an axis (a capsule: ``AXIS_SHAPES``)
     the "axis" frame (``axis_frame``) is T_c turned about that axis to the contact: the
-    presses that differ by a turn about the axis are one pattern in it. "translation" (the collider's origin with the world axes) is the
-    frame of fields trained before "contact" existed. collider: a Collider, its
-    ``params()`` (a sample set's meta "collider_params"), or None ("collider")."""
+    presses that differ by a turn about the axis are one pattern in it. "translation" (the
+    collider's origin with the world axes) is the frame of fields trained before "contact"
+    existed. collider: a Collider, its ``params()`` (a sample set's meta
+    "collider_params"), or None ("collider")."""
     if collider is None:
         return "collider"
     shape = collider.get("shape") if isinstance(collider, dict) else \
