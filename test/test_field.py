@@ -417,7 +417,7 @@ def test_contact_frame_field_runtime_checks_its_meta_and_builds_the_frame(tmp_pa
 
 
 def _turn_z(b):
-    return np.array([[np.cos(b), -np.sin(b), 0.0], [np.sin(b), np.cos(b), 0.0], [0.0, 0.0, 1.0]])
+    return axis_angle_to_matrix(np.array([0.0, 0.0, b]))
 
 
 def test_axis_frame_is_a_symmetry_of_the_capsule_that_brings_the_contact_into_the_xz_half_plane():

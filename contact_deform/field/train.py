@@ -256,6 +256,9 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
         if collider is not None:  # the collider's SDF at x_s's surface nodes
             phi_s = collider.sdf_world(Pose(R, t), xs[sn])[0]
         depths.append(-float(phi_s.min()) if phi_s is not None else np.nan)  # press_depth
+        # the contact direction (features.field_direction): the direction input, and the
+        # "axis" frame's, as the run time builds them
+        e = contact_direction_or_nearest(xs[sn], phi_s, t) if phi_s is not None else None
         if frame == "contact":  # from x_s's surface nodes, as the run time builds it
             surf = xs[sn]
             e3 = contact_direction(surf, phi_s, t)
@@ -264,13 +267,11 @@ def build_data(samples, mesh, subspace, cfg: TrainConfig, frame: str = "collider
                                 f"{CONTACT_CUTOFF * CONTACT_MARGIN * 1e3:.0f} mm of the "
                                 "collider, no contact frame")
             Rf = contact_frame(e3, UP)
-        elif frame == "axis":  # the contact direction of x_s's surface, as the run time's
-            Rf = axis_frame(R, contact_direction_or_nearest(xs[sn], phi_s, t))
+        elif frame == "axis":
+            Rf = axis_frame(R, e)
         else:
             Rf = frame_rotation(R, frame)
-        # the direction input (features.field_direction), in the field's frame
-        dirs.append(contact_direction_or_nearest(xs[sn], phi_s, t) @ Rf
-                    if phi_s is not None else np.full(3, np.nan))
+        dirs.append(e @ Rf if e is not None else np.full(3, np.nan))  # in the field's frame
         if Rf is not R:  # targets r = R^T d -> Rf^T d
             r = (r @ R.T) @ Rf
             R = Rf
